@@ -1,0 +1,38 @@
+# vlmplan: one Hydra job = one scenario (task x model) and planner; -m sweeps them.
+defaults:
+  - vlmplan_schema
+  - _self_
+  - env: cube_easy
+  - model: oracle
+  - planner: cl_short
+  - horizon: null     # horizon=full|half|short overrides the planner preset
+  - warm_start: null  # warm_start=on|off likewise
+  - override hydra/job_logging: vlmplan
+
+trials: 50            # how many of the 50 initial conditions, from the first
+seed: 0
+trial_workers: 1      # trials of one job run at once (for models behind an API)
+rerun: false          # true: run again trials already recorded as finished
+max_plan_actions: 200 # a longer plan is cut, with a note in the trial record
+
+tracking:
+  uri: null           # null: sqlite:///mlflow.db here; MLFLOW_TRACKING_URI overrides
+  experiment: vlmplan
+cache:
+  dir: .vlmplan_cache
+  enabled: true
+render:
+  width: 640
+  height: 480
+record:
+  video: false
+  images: true
+
+hydra:
+  run:
+    dir: multirun/single/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${env.id}_${model.id}_${planner.id}
+  job:
+    chdir: false

@@ -1,0 +1,1 @@
+id: cube_easy

@@ -1,0 +1,2 @@
+# @package planner
+horizon: short

@@ -1,0 +1,2 @@
+# @package planner
+warm_start: true

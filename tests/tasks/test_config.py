@@ -1,0 +1,84 @@
+from __future__ import annotations
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from omegaconf.errors import ValidationError
+
+from tests.conftest import compose_config
+from vlmplan.config import ConfigError, validate
+from vlmplan.tasks import task_ids
+
+PLANNERS = ["ol", "cl", "cl_full", "cl_half", "cl_short", "cl_half_nws", "cl_short_nws"]
+MODELS = ["oracle", "noisy_oracle", "smollm2", "gpt-4.1-mini", "gemini-2.5-flash", "llama-4-maverick", "litellm", "replay"]
+
+
+@pytest.mark.parametrize("task", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+def test_every_task_composes(task):
+    cfg = compose_config([f"env={task}"])
+    assert cfg.env.id == task
+    validate(cfg)
+
+
+def test_registered_tasks_match_config_group():
+    assert task_ids() == sorted(["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_planner_presets_compose(planner):
+    cfg = compose_config([f"planner={planner}"])
+    assert cfg.planner.id == planner
+    validate(cfg)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_model_presets_exist(model):
+    cfg = compose_config([f"model={model}"])
+    assert cfg.model.id == model
+
+
+def test_presets_set_horizon_and_warm_start():
+    cfg = compose_config(["planner=cl_half_nws"])
+    assert (cfg.planner.kind, cfg.planner.horizon, cfg.planner.warm_start) == ("closed_loop", "half", False)
+    cfg = compose_config(["planner=cl_half_nws", "horizon=short", "warm_start=on"])
+    assert (cfg.planner.horizon, cfg.planner.warm_start) == ("short", True)
+    cfg = compose_config(["planner=cl", "planner.horizon=3"])
+    assert cfg.planner.horizon == 3
+    validate(cfg)
+
+
+def test_wrong_type_fails_at_composition_naming_the_key():
+    with pytest.raises((ValidationError, ConfigCompositionException)) as err:
+        compose_config(["trials=many"])
+    assert "trials" in str(err.value) or "trials" in str(err.value.__cause__)
+
+
+def test_unknown_key_fails_at_composition():
+    with pytest.raises(ConfigCompositionException) as err:
+        compose_config(["planner.horizn=3"])
+    assert "horizn" in str(err.value) or "horizn" in str(err.value.__cause__)
+
+
+def test_unknown_task_option_lists_known():
+    with pytest.raises(ConfigCompositionException) as err:
+        compose_config(["env=cube_hard"])
+    assert "cube_easy" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("trials=0", "trials"),
+        ("trials=51", "trials"),
+        ("trial_workers=0", "trial_workers"),
+        ("planner.horizon=0", "planner.horizon"),
+        ("planner.horizon=long", "planner.horizon"),
+        ("env.id=nowhere", "env.id"),
+        ("planner.kind=sideways", "planner.kind"),
+    ],
+)
+def test_out_of_range_values_fail_validation_with_key_and_allowed(override, key):
+    cfg = compose_config([override])
+    with pytest.raises(ConfigError) as err:
+        validate(cfg)
+    assert key in str(err.value)
+    assert "allowed" in str(err.value) or "at least" in str(err.value)

@@ -1,0 +1,134 @@
+"""Initial conditions: 50 per task, each from a seed derived from (task, index).
+
+The seed is a hash of the task id and the index, so every process and every run draws the
+same conditions, whatever else has been sampled before.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmplan.tasks import layout
+from vlmplan.tasks.spec import ObjectSpec, TaskSpec
+
+N_INITIAL_CONDITIONS = 50
+_MAX_ATTEMPTS = 2000
+
+
+class TrialIndexError(ValueError):
+    """A trial index outside the task's initial conditions."""
+
+
+@dataclass(frozen=True)
+class InitialCondition:
+    """Where each object starts: name -> (x, y, z, yaw), in the order of the task's objects."""
+
+    task: str
+    index: int
+    poses: tuple[tuple[str, tuple[float, float, float, float]], ...]
+
+    def as_dict(self) -> dict[str, tuple[float, float, float, float]]:
+        return dict(self.poses)
+
+
+def condition_seed(task_id: str, index: int) -> int:
+    digest = hashlib.sha256(f"vlmplan/{task_id}/{index}".encode()).digest()
+    return int.from_bytes(digest[:8], "little")
+
+
+def _grasp_clear(spec: ObjectSpec, x: float, y: float, yaw: float, others: list[tuple[float, float, float]]) -> bool:
+    """Some top-down finger orientation around the object clears every other object."""
+    if spec.width >= layout.MAX_OPENING:
+        return True  # the open fingers rest on top of a wide object (suction-style grasp)
+    half_open = min(layout.MAX_OPENING, spec.width + 2 * layout.FINGER_MARGIN) / 2
+    reach = half_open + layout.FINGER_THICKNESS
+    if spec.shape == "box" and spec.size[0] != spec.size[1]:
+        candidates = [yaw + (0.0 if spec.size[0] < spec.size[1] else np.pi / 2)]
+    elif spec.shape in ("box",):
+        candidates = [yaw, yaw + np.pi / 2]
+    elif spec.shape in ("ellipsoid", "capsule"):
+        candidates = [yaw + np.pi / 2]  # close across the short axis
+    else:
+        candidates = list(np.linspace(0.0, np.pi, 12, endpoint=False))
+    for axis_yaw in candidates:
+        # Each fingertip approximated by a disc that covers its rectangle.
+        tip_r = 0.5 * float(np.hypot(layout.FINGER_THICKNESS, layout.FINGER_WIDTH))
+        d = reach - layout.FINGER_THICKNESS / 2
+        tips = [(x + s * d * np.cos(axis_yaw), y + s * d * np.sin(axis_yaw)) for s in (-1, 1)]
+        if all(np.hypot(tx - ox, ty - oy) >= tip_r + orad + 0.003 for tx, ty in tips for ox, oy, orad in others):
+            return True
+    return False
+
+
+def _clear_of_receptacles(task: TaskSpec, spec: ObjectSpec, x: float, y: float) -> bool:
+    r = spec.footprint_radius + layout.STAGING_GAP
+    for rec in task.receptacles:
+        cx, cy = rec.center
+        if rec.kind == "basket":
+            hx, hy = rec.half_size[0] + rec.wall, rec.half_size[1] + rec.wall
+            dx, dy = max(abs(x - cx) - hx, 0.0), max(abs(y - cy) - hy, 0.0)
+            if np.hypot(dx, dy) < r:
+                return False
+        elif np.hypot(x - cx, y - cy) < rec.radius + rec.wall + r:
+            return False
+    return True
+
+
+def _sample(task: TaskSpec, rng: np.random.Generator) -> list[tuple[str, tuple[float, float, float, float]]] | None:
+    placed: list[tuple[float, float, float]] = []
+    poses: dict[str, tuple[float, float, float, float]] = {}
+    # Largest first: they are the hardest to fit.
+    for spec in sorted(task.objects, key=lambda o: -o.footprint_radius):
+        r = spec.footprint_radius
+        for _ in range(_MAX_ATTEMPTS):
+            x = float(rng.uniform(layout.STAGING_X[0] + r, layout.STAGING_X[1] - r))
+            y = float(rng.uniform(layout.STAGING_Y[0] + r, layout.STAGING_Y[1] - r))
+            yaw = float(rng.uniform(-np.pi, np.pi))
+            dist = float(layout.distance_to_base(np.array([x, y])))
+            if not layout.REACH_MIN <= dist <= layout.REACH_MAX:
+                continue
+            if any(np.hypot(x - ox, y - oy) < r + orad + layout.STAGING_GAP for ox, oy, orad in placed):
+                continue
+            if not _clear_of_receptacles(task, spec, x, y):
+                continue
+            if not _grasp_clear(spec, x, y, yaw, placed):
+                continue
+            # The new object must not block the grasp of those already placed either.
+            ok = True
+            for other in poses:
+                o = task.object(other)
+                ox, oy, _, oyaw = poses[other]
+                rest = [p for p in placed if (p[0], p[1]) != (ox, oy)] + [(x, y, r)]
+                if not _grasp_clear(o, ox, oy, oyaw, rest):
+                    ok = False
+                    break
+            if not ok:
+                continue
+            placed.append((x, y, r))
+            poses[spec.name] = (x, y, layout.TABLE_TOP_Z + spec.height / 2, yaw)
+            break
+        else:
+            return None
+    return [(o.name, poses[o.name]) for o in task.objects]
+
+
+@functools.lru_cache(maxsize=None)
+def initial_condition(task: TaskSpec, index: int) -> InitialCondition:
+    """The ``index``-th initial condition of ``task`` (0 to 49), the same on every run."""
+    if not isinstance(index, (int, np.integer)) or isinstance(index, bool) or not 0 <= index < N_INITIAL_CONDITIONS:
+        raise TrialIndexError(
+            f"trial index {index!r} is out of range: task {task.id!r} has initial conditions 0 to {N_INITIAL_CONDITIONS - 1}"
+        )
+    rng = np.random.Generator(np.random.PCG64(condition_seed(task.id, int(index))))
+    while True:  # a failed draw moves on in the same stream: still deterministic
+        poses = _sample(task, rng)
+        if poses is not None:
+            return InitialCondition(task.id, int(index), tuple(poses))
+
+
+def all_initial_conditions(task: TaskSpec) -> list[InitialCondition]:
+    return [initial_condition(task, i) for i in range(N_INITIAL_CONDITIONS)]

@@ -1,0 +1,253 @@
+"""The MuJoCo scene of a task: robosuite's table arena, Panda and objects in one model.
+
+The model is compiled once per task and process; each :class:`Scene` owns its ``MjData``, so
+reset, motion and rendering reuse it instead of rebuilding anything per trial or action.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+import types
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmplan.tasks import layout
+from vlmplan.tasks.spec import ObjectSpec, Receptacle, TaskSpec
+
+log = logging.getLogger(__name__)
+
+ROBOT_PREFIX = "robot0_"
+GRIPPER_PREFIX = "gripper0_right_"
+ARM_JOINTS = tuple(f"{ROBOT_PREFIX}joint{i}" for i in range(1, 8))
+FINGER_JOINTS = (f"{GRIPPER_PREFIX}finger_joint1", f"{GRIPPER_PREFIX}finger_joint2")
+EEF_BODY = f"{GRIPPER_PREFIX}eef"
+TCP_SITE = f"{GRIPPER_PREFIX}grip_site"
+ROBOT_BASE_BODY = f"{ROBOT_PREFIX}base"
+# Home: the arm folded back over its base, gripper down, out of the cameras' way.
+HOME_QPOS = np.array([0.0, -1.2, 0.0, -3.0, 0.0, 1.8, 0.785])
+CAMERAS = ("front", "top")
+
+
+def _quiet_robosuite() -> None:
+    """robosuite warns at import about optional extras we do not use; keep errors only.
+
+    It reads its settings from an optional ``robosuite.macros_private`` module; we provide one.
+    """
+    if "robosuite.macros_private" not in sys.modules:
+        private = types.ModuleType("robosuite.macros_private")
+        private.CONSOLE_LOGGING_LEVEL = "ERROR"  # type: ignore[attr-defined]
+        private.FILE_LOGGING_LEVEL = None  # type: ignore[attr-defined]
+        sys.modules["robosuite.macros_private"] = private
+
+
+@functools.lru_cache(maxsize=None)
+def scene_xml(task: TaskSpec) -> str:
+    """The task's MJCF, assembled from robosuite's models (cached per process)."""
+    _quiet_robosuite()
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.bases import robot_base_factory
+    from robosuite.models.grippers import gripper_factory
+    from robosuite.models.robots import Panda
+    from robosuite.models.tasks import ManipulationTask
+    from robosuite.utils.mjcf_utils import array_to_string, new_element
+
+    from vlmplan.tasks.models import basket_model, object_model, plate_model
+
+    robot = Panda(idn=0)
+    robot.add_base(robot_base_factory(robot.default_base, idn=0))
+    robot.add_gripper(gripper_factory("PandaGripper", idn="0_right"), robot.eef_name["right"])
+    robot.set_base_xpos(robot.base_xpos_offset["table"](layout.TABLE_FULL_SIZE[0]))
+
+    arena = TableArena(table_full_size=layout.TABLE_FULL_SIZE, table_offset=(0, 0, layout.TABLE_TOP_Z))
+    arena.set_origin([0, 0, 0])
+    for name, pos, xyaxes in _camera_poses():
+        arena.worldbody.append(
+            new_element("camera", name=name, pos=array_to_string(pos), xyaxes=array_to_string(xyaxes), fovy="50")
+        )
+
+    receptacles = []
+    for rec in task.receptacles:
+        model = basket_model(rec) if rec.kind == "basket" else plate_model(rec)
+        body = model.get_obj()
+        body.set("pos", array_to_string((rec.center[0], rec.center[1], layout.TABLE_TOP_Z + rec.rim_height / 2)))
+        receptacles.append(model)
+    objects = [object_model(obj) for obj in task.objects]
+
+    world = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=receptacles + objects)
+    option = world.root.find("option")
+    if option is not None:
+        option.set("timestep", "0.002")
+    return world.get_xml()
+
+
+def _camera_poses() -> list[tuple[str, tuple[float, float, float], tuple[float, ...]]]:
+    look_at = np.array([-0.22, 0.0, layout.TABLE_TOP_Z])
+    tilt = np.deg2rad(42.0)
+    back = np.array([np.cos(tilt), 0.0, np.sin(tilt)])
+    front_pos = look_at + 1.2 * back
+    front_axes = (0.0, 1.0, 0.0, -np.sin(tilt), 0.0, np.cos(tilt))
+    top_pos = (-0.16, 0.0, layout.TABLE_TOP_Z + 1.0)
+    top_axes = (0.0, -1.0, 0.0, 1.0, 0.0, 0.0)
+    return [("front", tuple(front_pos), front_axes), ("top", top_pos, top_axes)]
+
+
+@functools.lru_cache(maxsize=None)
+def compiled_model(task: TaskSpec):  # -> mujoco.MjModel
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(scene_xml(task))
+
+
+@dataclass(frozen=True)
+class ObjectPose:
+    """An object's pose as the rest of the code uses it: position and yaw (and full quat)."""
+
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]  # w, x, y, z
+
+    @property
+    def yaw(self) -> float:
+        w, x, y, z = self.quat
+        return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+    @property
+    def tilt(self) -> float:
+        """Angle between the object's z axis and the world's z axis."""
+        w, x, y, z = self.quat
+        zz = 1 - 2 * (x * x + y * y)
+        return float(np.arccos(np.clip(zz, -1.0, 1.0)))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    w, x, y, z = quat
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+class Scene:
+    """A task's live MuJoCo state: object poses, the arm, and who holds what."""
+
+    def __init__(self, task: TaskSpec) -> None:
+        import mujoco
+
+        self.task = task
+        self.model = compiled_model(task)
+        self.data = mujoco.MjData(self.model)
+        self.held: str | None = None
+        m = self.model
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        self.arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ARM_JOINTS])
+        self.arm_dadr = np.array([m.jnt_dofadr[jid(n)] for n in ARM_JOINTS])
+        self.finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in FINGER_JOINTS])
+        self.finger_dadr = np.array([m.jnt_dofadr[jid(n)] for n in FINGER_JOINTS])
+        self.obj_qadr = {o.name: int(m.jnt_qposadr[jid(f"{o.name}_joint0")]) for o in task.objects}
+        self.obj_dadr = {o.name: int(m.jnt_dofadr[jid(f"{o.name}_joint0")]) for o in task.objects}
+        self.obj_body = {
+            o.name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{o.name}_root") for o in task.objects
+        }
+        self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
+        self.eef_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
+        self.finger_range = m.jnt_range[[jid(n) for n in FINGER_JOINTS]].copy()
+
+    # -- state -------------------------------------------------------------------------------
+    def reset(self, object_poses: dict[str, tuple[float, float, float, float]]) -> None:
+        """Put the arm home and each object at (x, y, z, yaw), then recompute derived state."""
+        import mujoco
+
+        mujoco.mj_resetData(self.model, self.data)
+        self.held = None
+        self.set_arm(HOME_QPOS)
+        self.set_fingers(0.04)
+        for name, (x, y, z, yaw) in object_poses.items():
+            self.set_object_pose(name, np.array([x, y, z]), yaw_quat(yaw))
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_arm(self, q: np.ndarray) -> None:
+        self.data.qpos[self.arm_qadr] = q
+        self.data.qvel[self.arm_dadr] = 0.0
+
+    def arm_q(self) -> np.ndarray:
+        return self.data.qpos[self.arm_qadr].copy()
+
+    def set_fingers(self, half_opening: float) -> None:
+        """Each finger's travel from the centre, in metres (0 closed, 0.04 fully open)."""
+        h = float(np.clip(half_opening, 0.0, 0.04))
+        self.data.qpos[self.finger_qadr] = (h, -h)
+        self.data.qvel[self.finger_dadr] = 0.0
+
+    def set_object_pose(self, name: str, pos: np.ndarray, quat: np.ndarray) -> None:
+        a = self.obj_qadr[name]
+        self.data.qpos[a : a + 3] = pos
+        self.data.qpos[a + 3 : a + 7] = quat
+        d = self.obj_dadr[name]
+        self.data.qvel[d : d + 6] = 0.0
+
+    def object_pose(self, name: str) -> ObjectPose:
+        a = self.obj_qadr[name]
+        q = self.data.qpos
+        return ObjectPose(tuple(float(v) for v in q[a : a + 3]), tuple(float(v) for v in q[a + 3 : a + 7]))  # type: ignore[arg-type]
+
+    def object_world_points(self, name: str) -> np.ndarray:
+        """The object's conservative hull points in the world frame, from the MuJoCo state."""
+        a = self.obj_qadr[name]
+        pos, quat = self.data.qpos[a : a + 3], self.data.qpos[a + 3 : a + 7]
+        return self.task.object(name).hull_points() @ quat_to_mat(quat).T + pos
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, str | None]:
+        return self.data.qpos.copy(), self.data.qvel.copy(), self.held
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray, str | None]) -> None:
+        import mujoco
+
+        qpos, qvel, held = snap
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        self.data.qacc_warmstart[:] = 0.0
+        self.held = held
+        mujoco.mj_forward(self.model, self.data)
+
+    def state_bytes(self) -> bytes:
+        """The full configuration, for bit-for-bit comparisons."""
+        return self.data.qpos.tobytes() + (self.held or "").encode()
+
+    # -- receptacles -------------------------------------------------------------------------
+    def receptacle_of(self, name: str) -> str | None:
+        """The receptacle the object rests fully inside, if any (footprint within the inner boundary)."""
+        if self.held == name:
+            return None
+        pts = self.object_world_points(name)
+        bottom = float(pts[:, 2].min())
+        for rec in self.task.receptacles:
+            if rec_contains(rec, pts[:, :2]) and bottom <= layout.TABLE_TOP_Z + rec.rim_height + 0.05:
+                return rec.name
+        return None
+
+    def logical_receptacle_of_point(self, xy: tuple[float, float]) -> str | None:
+        """The receptacle whose inner boundary contains a point (how a planned place is read)."""
+        for rec in self.task.receptacles:
+            if bool(rec.contains_xy(np.asarray(xy))):
+                return rec.name
+        return None
+
+
+def rec_contains(rec: Receptacle, footprint_xy: np.ndarray) -> bool:
+    return bool(np.all(rec.contains_xy(footprint_xy)))
+
+
+def footprint(spec: ObjectSpec, x: float, y: float, yaw: float) -> np.ndarray:
+    """The upright object's footprint points at (x, y, yaw), for planning and sampling."""
+    pts = spec.hull_points()[:, :2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    return pts @ np.array([[c, s], [-s, c]]) + np.array([x, y])
