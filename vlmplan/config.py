@@ -108,9 +108,13 @@ def validate(cfg: DictConfig) -> None:
 
     _load_all()
     if cfg.env.id not in TASKS:
-        raise ConfigError(f"env.id={cfg.env.id!r} is not a task; allowed: {', '.join(TASKS.names())}")
+        raise ConfigError(
+            f"env.id={cfg.env.id!r} is not a task; allowed: {', '.join(TASKS.names())}"
+        )
     if not 1 <= cfg.trials <= 50:
-        raise ConfigError(f"trials={cfg.trials} is out of range; allowed: 1 to 50 (initial conditions per task)")
+        raise ConfigError(
+            f"trials={cfg.trials} is out of range; allowed: 1 to 50 (initial conditions per task)"
+        )
     if cfg.trial_workers < 1:
         raise ConfigError(f"trial_workers={cfg.trial_workers} must be at least 1")
     if cfg.planner.kind not in PLANNER_KINDS:
@@ -125,4 +129,6 @@ def validate(cfg: DictConfig) -> None:
     if cfg.max_plan_actions < 1:
         raise ConfigError(f"max_plan_actions={cfg.max_plan_actions} must be at least 1")
     if cfg.render.width < 16 or cfg.render.height < 16:
-        raise ConfigError(f"render size {cfg.render.width}x{cfg.render.height} is too small; at least 16x16")
+        raise ConfigError(
+            f"render size {cfg.render.width}x{cfg.render.height} is too small; at least 16x16"
+        )

@@ -72,7 +72,9 @@ class SceneRenderer:
         return self._renderer.render()
 
     def views(self, data) -> Views:
-        return Views(front=encode_png(self.render(data, "front")), top=encode_png(self.render(data, "top")))
+        return Views(
+            front=encode_png(self.render(data, "front")), top=encode_png(self.render(data, "top"))
+        )
 
     def close(self) -> None:
         self._renderer.close()

@@ -9,7 +9,16 @@ from vlmplan.config import ConfigError, validate
 from vlmplan.tasks import task_ids
 
 PLANNERS = ["ol", "cl", "cl_full", "cl_half", "cl_short", "cl_half_nws", "cl_short_nws"]
-MODELS = ["oracle", "noisy_oracle", "smollm2", "gpt-4.1-mini", "gemini-2.5-flash", "llama-4-maverick", "litellm", "replay"]
+MODELS = [
+    "oracle",
+    "noisy_oracle",
+    "smollm2",
+    "gpt-4.1-mini",
+    "gemini-2.5-flash",
+    "llama-4-maverick",
+    "litellm",
+    "replay",
+]
 
 
 @pytest.mark.parametrize("task", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
@@ -38,7 +47,11 @@ def test_model_presets_exist(model):
 
 def test_presets_set_horizon_and_warm_start():
     cfg = compose_config(["planner=cl_half_nws"])
-    assert (cfg.planner.kind, cfg.planner.horizon, cfg.planner.warm_start) == ("closed_loop", "half", False)
+    assert (cfg.planner.kind, cfg.planner.horizon, cfg.planner.warm_start) == (
+        "closed_loop",
+        "half",
+        False,
+    )
     cfg = compose_config(["planner=cl_half_nws", "horizon=short", "warm_start=on"])
     assert (cfg.planner.horizon, cfg.planner.warm_start) == ("short", True)
     cfg = compose_config(["planner=cl", "planner.horizon=3"])

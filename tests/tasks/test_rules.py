@@ -88,13 +88,25 @@ OBJS = ("a", "b", "c", "d")
     [
         (Before("a", "b"), [("b", "basket"), ("a", "basket"), ("c", "basket"), ("d", "basket")]),
         (Adjacent("a", "b"), [("a", "basket"), ("c", "basket"), ("b", "basket"), ("d", "basket")]),
-        (RightAfter("b", "a"), [("b", "basket"), ("a", "basket"), ("c", "basket"), ("d", "basket")]),
-        (NotAdjacent("a", "b"), [("c", "basket"), ("a", "basket"), ("b", "basket"), ("d", "basket")]),
+        (
+            RightAfter("b", "a"),
+            [("b", "basket"), ("a", "basket"), ("c", "basket"), ("d", "basket")],
+        ),
+        (
+            NotAdjacent("a", "b"),
+            [("c", "basket"), ("a", "basket"), ("b", "basket"), ("d", "basket")],
+        ),
         (NotFirst("a"), [("a", "basket"), ("b", "basket"), ("c", "basket"), ("d", "basket")]),
         (NotLast("d"), [("a", "basket"), ("b", "basket"), ("c", "basket"), ("d", "basket")]),
         (In("a", "plate"), [("a", "basket"), ("b", "plate"), ("c", "plate"), ("d", "plate")]),
-        (AllBefore("basket", "plate"), [("a", "basket"), ("b", "plate"), ("c", "basket"), ("d", "plate")]),
-        (PlaceOnce(), [("a", None), ("a", "basket"), ("b", "basket"), ("c", "plate"), ("d", "plate")]),
+        (
+            AllBefore("basket", "plate"),
+            [("a", "basket"), ("b", "plate"), ("c", "basket"), ("d", "plate")],
+        ),
+        (
+            PlaceOnce(),
+            [("a", None), ("a", "basket"), ("b", "basket"), ("c", "plate"), ("d", "plate")],
+        ),
     ],
 )
 def test_each_rule_kind_can_be_violated_alone(rule, events):
@@ -111,9 +123,15 @@ def _companions(events):
     order = [o for o, r in events if r is not None]
     order = list(dict.fromkeys(order))
     final = {o: r for o, r in events}
-    rules = [Before(order[0], order[-1]), Adjacent(order[0], order[1]), RightAfter(order[1], order[0]),
-             NotAdjacent(order[0], order[-1]), NotFirst(order[-1]), NotLast(order[0]),
-             In(order[-1], final[order[-1]])]
+    rules = [
+        Before(order[0], order[-1]),
+        Adjacent(order[0], order[1]),
+        RightAfter(order[1], order[0]),
+        NotAdjacent(order[0], order[-1]),
+        NotFirst(order[-1]),
+        NotLast(order[0]),
+        In(order[-1], final[order[-1]]),
+    ]
     if all(r == "basket" for _, r in events if r):
         rules.append(AllBefore("basket", "plate"))
     if len({o for o, _ in events}) == len(events):

@@ -13,7 +13,12 @@ import pytest
 from vlmplan.registry import UnknownIdError
 from vlmplan.render import SceneRenderer
 from vlmplan.tasks import get_task, layout
-from vlmplan.tasks.sampling import N_INITIAL_CONDITIONS, TrialIndexError, all_initial_conditions, initial_condition
+from vlmplan.tasks.sampling import (
+    N_INITIAL_CONDITIONS,
+    TrialIndexError,
+    all_initial_conditions,
+    initial_condition,
+)
 from vlmplan.tasks.scene import Scene, yaw_quat
 from vlmplan.tasks.state_text import STATE_HEADER, domain_description, state_text
 
@@ -30,7 +35,10 @@ def _contacts(scene: Scene) -> list[tuple[str, str, float]]:
     mujoco.mj_forward(m, d)
     out = []
     for c in d.contact[: d.ncon]:
-        b1, b2 = (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) for g in (c.geom1, c.geom2))
+        b1, b2 = (
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])
+            for g in (c.geom1, c.geom2)
+        )
         out.append((b1, b2, float(c.dist)))
     return out
 
@@ -56,7 +64,9 @@ def test_object_dimensions_match_spec(scene):
         if obj.shape == "box":
             np.testing.assert_allclose(2 * size, obj.size, atol=1e-9)
         elif obj.shape == "cylinder":
-            np.testing.assert_allclose([2 * size[0], 2 * size[1]], [obj.size[0], obj.size[2]], atol=1e-9)
+            np.testing.assert_allclose(
+                [2 * size[0], 2 * size[1]], [obj.size[0], obj.size[2]], atol=1e-9
+            )
         elif obj.shape == "sphere":
             assert 2 * size[0] == pytest.approx(obj.size[0])
 
@@ -75,14 +85,24 @@ def test_fifty_initial_conditions_satisfy_the_rules(scene):
             assert layout.REACH_MIN <= dist <= layout.REACH_MAX, (condition.index, name, dist)
             pts = scene.object_world_points(name)
             tol = 0.002  # the hull points circumscribe round shapes, about 1 % wide
-            assert layout.STAGING_X[0] - tol <= pts[:, 0].min() and pts[:, 0].max() <= layout.STAGING_X[1] + tol
-            assert layout.STAGING_Y[0] - tol <= pts[:, 1].min() and pts[:, 1].max() <= layout.STAGING_Y[1] + tol
+            assert (
+                layout.STAGING_X[0] - tol <= pts[:, 0].min()
+                and pts[:, 0].max() <= layout.STAGING_X[1] + tol
+            )
+            assert (
+                layout.STAGING_Y[0] - tol <= pts[:, 1].min()
+                and pts[:, 1].max() <= layout.STAGING_Y[1] + tol
+            )
             assert scene.receptacle_of(name) is None
             # Resting on the table.
-            assert scene.object_pose(name).pos[2] == pytest.approx(layout.TABLE_TOP_Z + spec.height / 2)
+            assert scene.object_pose(name).pos[2] == pytest.approx(
+                layout.TABLE_TOP_Z + spec.height / 2
+            )
         for b1, b2, dist in _contacts(scene):
             pair = {b1, b2}
-            touching_other = pair <= object_bodies or (pair & object_bodies and pair & receptacle_bodies)
+            touching_other = pair <= object_bodies or (
+                pair & object_bodies and pair & receptacle_bodies
+            )
             assert not (touching_other and dist < 0.005), (condition.index, b1, b2, dist)
     yaws = [pose[3] for c in conditions for _, pose in c.poses]
     assert np.ptp(yaws) > 5.0  # random yaw over the whole circle
@@ -91,10 +111,16 @@ def test_fifty_initial_conditions_satisfy_the_rules(scene):
 def test_conditions_identical_in_another_process():
     code = (
         "import json; from vlmplan.tasks import get_task; from vlmplan.tasks.sampling import all_initial_conditions;"
-        "print(json.dumps({t: [c.poses for c in all_initial_conditions(get_task(t))] for t in %r}))" % TASKS
+        f"print(json.dumps({{t: [c.poses for c in all_initial_conditions(get_task(t))] for t in {TASKS!r}}}))"
     )
-    other = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
-    here = json.loads(json.dumps({t: [c.poses for c in all_initial_conditions(get_task(t))] for t in TASKS}))
+    other = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", code], check=True, capture_output=True, text=True
+        ).stdout
+    )
+    here = json.loads(
+        json.dumps({t: [c.poses for c in all_initial_conditions(get_task(t))] for t in TASKS})
+    )
     assert other == here
 
 
@@ -137,10 +163,16 @@ def test_state_text_reads_the_mujoco_state(scene):
     assert desc.startswith(scene.task.description().rstrip("\n") + "\n\n" + STATE_HEADER)
 
 
-def _place(scene: Scene, name: str, x: float, y: float, yaw: float = 0.0, lift: float = 0.0) -> None:
+def _place(
+    scene: Scene, name: str, x: float, y: float, yaw: float = 0.0, lift: float = 0.0
+) -> None:
     rec_floor = 0.0
     spec = scene.task.object(name)
-    scene.set_object_pose(name, np.array([x, y, layout.TABLE_TOP_Z + rec_floor + spec.height / 2 + lift]), yaw_quat(yaw))
+    scene.set_object_pose(
+        name,
+        np.array([x, y, layout.TABLE_TOP_Z + rec_floor + spec.height / 2 + lift]),
+        yaw_quat(yaw),
+    )
     mujoco.mj_forward(scene.model, scene.data)
 
 

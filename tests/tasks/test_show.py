@@ -10,11 +10,30 @@ from vlmplan.tasks.show import main
 
 @pytest.mark.parametrize("task", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
 def test_show_writes_two_views_and_state(task, tmp_path):
-    assert main(["--env", task, "--trial", "4", "--out", str(tmp_path), "--width", "160", "--height", "120"]) == 0
+    assert (
+        main(
+            [
+                "--env",
+                task,
+                "--trial",
+                "4",
+                "--out",
+                str(tmp_path),
+                "--width",
+                "160",
+                "--height",
+                "120",
+            ]
+        )
+        == 0
+    )
     stem = tmp_path / f"{task}_04"
     for suffix in ("_front.png", "_top.png"):
         assert (tmp_path / f"{task}_04{suffix}").read_bytes().startswith(b"\x89PNG")
-    assert "The current state of the environment is:" in (tmp_path / f"{task}_04_state.txt").read_text()
+    assert (
+        "The current state of the environment is:"
+        in (tmp_path / f"{task}_04_state.txt").read_text()
+    )
     assert stem.parent == tmp_path
 
 
@@ -27,7 +46,17 @@ def test_show_command_line_reports_bad_input(tmp_path):
     assert run.returncode == 2
     assert "cube_easy" in run.stderr and "cube_eazy" in run.stderr
     run = subprocess.run(
-        [sys.executable, "-m", "vlmplan.tasks.show", "--env", "cube_easy", "--trial", "77", "--out", str(tmp_path)],
+        [
+            sys.executable,
+            "-m",
+            "vlmplan.tasks.show",
+            "--env",
+            "cube_easy",
+            "--trial",
+            "77",
+            "--out",
+            str(tmp_path),
+        ],
         capture_output=True,
         text=True,
     )

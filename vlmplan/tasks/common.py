@@ -24,7 +24,9 @@ PLATE = Receptacle(
 )
 
 
-def _ycb(name: str, shape: str, size_mm: tuple[float, float, float], rgba: tuple[float, float, float]) -> ObjectSpec:
+def _ycb(
+    name: str, shape: str, size_mm: tuple[float, float, float], rgba: tuple[float, float, float]
+) -> ObjectSpec:
     return ObjectSpec(name, shape, tuple(s / 1000.0 for s in size_mm), (*rgba, 1.0))  # type: ignore[arg-type]
 
 

@@ -14,7 +14,7 @@ ROBOT_BASE_XY = (-0.65, 0.0)
 
 BASKET_CENTER = (-0.27, -0.34)
 BASKET_INNER_HALF = (0.14, 0.14)  # inner 0.28 x 0.28 m
-BASKET_RIM_HEIGHT = 0.02
+BASKET_RIM_HEIGHT = 0.025  # walls from the table: 2 cm above the 5 mm floor
 PLATE_CENTER = (-0.27, 0.34)
 PLATE_INNER_RADIUS = 0.14
 PLATE_RIM_HEIGHT = 0.012
@@ -23,16 +23,24 @@ PLATE_RIM_HEIGHT = 0.012
 # an annulus around the base where a top-down grasp is comfortably reachable.
 STAGING_X = (-0.43, 0.07)
 STAGING_Y = (-0.18, 0.18)
-REACH_MIN = 0.27
+REACH_MIN = 0.32
 REACH_MAX = 0.70
 # Clearance kept between the footprints of staged objects, and to a receptacle's outer edge.
 STAGING_GAP = 0.012
+RECEPTACLE_GAP = 0.03  # room for a finger between an object and a receptacle's wall
 # A Panda fingertip seen from above, for the graspability check: thickness along the closing
 # axis and width across it, and the margin the fingers open beyond an object's width.
 FINGER_THICKNESS = 0.022
-FINGER_WIDTH = 0.024
+FINGER_WIDTH = 0.03
 FINGER_MARGIN = 0.010
 MAX_OPENING = 0.08
+GRASP_DEPTH = 0.025  # the fingertips close this far below an object's top
+# The hand above the fingers, seen from above: half extents along and across the closing axis,
+# and the height of its lowest point above the TCP (from robosuite's Panda hand mesh bounds).
+PALM_HALF_LENGTH = 0.105
+PALM_HALF_WIDTH = 0.034
+PALM_ABOVE_TCP = 0.028
+GRASP_CLEARANCE = 0.006
 
 
 def distance_to_base(xy: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ def object_model(spec: ObjectSpec) -> CompositeObject:
     """One free-floating object of primitive geometry with the spec's dimensions."""
     sx, sy, sz = (0.5 * s for s in spec.size)
     quat: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+    size: tuple[float, ...]
     if spec.shape == "box":
         geom_type, size = "box", (sx, sy, sz)
     elif spec.shape == "cylinder":
@@ -68,7 +69,9 @@ def plate_model(rec: Receptacle, segments: int = 24) -> CompositeObject:
         a = 2 * np.pi * i / segments
         quat = (np.cos(a / 2), 0.0, 0.0, np.sin(a / 2))
         pos = ((r + w / 2) * np.cos(a), (r + w / 2) * np.sin(a), h / 2)
-        geoms.append((f"rim{i}", (w / 2, seg_len / 2, h / 2), pos, (0.66, 0.08, 0.07, 1.0), "box", quat))
+        geoms.append(
+            (f"rim{i}", (w / 2, seg_len / 2, h / 2), pos, (0.66, 0.08, 0.07, 1.0), "box", quat)
+        )
     return _fixed_composite(rec.name, (r + w, r + w, h / 2), geoms, shift_z=-h / 2)
 
 

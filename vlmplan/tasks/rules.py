@@ -29,7 +29,9 @@ class LogicalSequence:
     all_objects: frozenset[str]
 
     @classmethod
-    def from_events(cls, events: Iterable[PlaceEvent], all_objects: Iterable[str]) -> LogicalSequence:
+    def from_events(
+        cls, events: Iterable[PlaceEvent], all_objects: Iterable[str]
+    ) -> LogicalSequence:
         events = tuple(events)
         order: list[str] = []
         final: dict[str, str | None] = {}

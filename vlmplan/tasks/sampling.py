@@ -40,32 +40,65 @@ def condition_seed(task_id: str, index: int) -> int:
     return int.from_bytes(digest[:8], "little")
 
 
-def _grasp_clear(spec: ObjectSpec, x: float, y: float, yaw: float, others: list[tuple[float, float, float]]) -> bool:
-    """Some top-down finger orientation around the object clears every other object."""
+def _disc_hits_rect(
+    px: float, py: float, r: float, cx: float, cy: float, yaw: float, hl: float, hw: float
+) -> bool:
+    """Whether a disc meets a rectangle centred at (cx, cy), half length hl along ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = px - cx, py - cy
+    u, v = dx * c + dy * s, -dx * s + dy * c
+    return bool(np.hypot(max(abs(u) - hl, 0.0), max(abs(v) - hw, 0.0)) < r)
+
+
+def grasp_yaw_candidates(spec: ObjectSpec, yaw: float) -> list[float]:
+    """Closing-axis yaws a top-down grasp may use (the executor tries the same ones)."""
+    if spec.shape in ("sphere", "cylinder"):
+        return [k * np.pi / 4 for k in range(4)]
+    if spec.shape == "box" and abs(spec.size[0] - spec.size[1]) < 1e-6:
+        return [yaw, yaw + np.pi / 2]
+    if spec.shape == "box" and spec.size[0] < spec.size[1]:
+        return [yaw]
+    return [yaw + np.pi / 2]  # long along x: close across y
+
+
+def _grasp_clear(
+    spec: ObjectSpec,
+    x: float,
+    y: float,
+    yaw: float,
+    others: list[tuple[float, float, float, float]],
+) -> bool:
+    """Some top-down grasp orientation keeps the fingers and the palm clear of every other
+    object (each given as x, y, enclosing radius, top height above the table)."""
+    top = spec.height
     if spec.width >= layout.MAX_OPENING:
-        return True  # the open fingers rest on top of a wide object (suction-style grasp)
-    half_open = min(layout.MAX_OPENING, spec.width + 2 * layout.FINGER_MARGIN) / 2
-    reach = half_open + layout.FINGER_THICKNESS
-    if spec.shape == "box" and spec.size[0] != spec.size[1]:
-        candidates = [yaw + (0.0 if spec.size[0] < spec.size[1] else np.pi / 2)]
-    elif spec.shape in ("box",):
-        candidates = [yaw, yaw + np.pi / 2]
-    elif spec.shape in ("ellipsoid", "capsule"):
-        candidates = [yaw + np.pi / 2]  # close across the short axis
+        tcp_z, reach = top, layout.MAX_OPENING / 2 + layout.FINGER_THICKNESS
     else:
-        candidates = list(np.linspace(0.0, np.pi, 12, endpoint=False))
-    for axis_yaw in candidates:
-        # Each fingertip approximated by a disc that covers its rectangle.
-        tip_r = 0.5 * float(np.hypot(layout.FINGER_THICKNESS, layout.FINGER_WIDTH))
-        d = reach - layout.FINGER_THICKNESS / 2
-        tips = [(x + s * d * np.cos(axis_yaw), y + s * d * np.sin(axis_yaw)) for s in (-1, 1)]
-        if all(np.hypot(tx - ox, ty - oy) >= tip_r + orad + 0.003 for tx, ty in tips for ox, oy, orad in others):
+        tcp_z = top - min(layout.GRASP_DEPTH, top / 2)
+        reach = (
+            min(layout.MAX_OPENING, spec.width + 2 * layout.FINGER_MARGIN) / 2
+            + layout.FINGER_THICKNESS
+        )
+    palm_z = tcp_z + layout.PALM_ABOVE_TCP
+    for axis_yaw in grasp_yaw_candidates(spec, yaw):
+        ok = True
+        for ox, oy, orad, otop in others:
+            grow = orad + layout.GRASP_CLEARANCE
+            if _disc_hits_rect(ox, oy, grow, x, y, axis_yaw, reach, layout.FINGER_WIDTH / 2):
+                ok = False  # the open fingers come down beside the object
+                break
+            if otop > palm_z and _disc_hits_rect(
+                ox, oy, grow, x, y, axis_yaw, layout.PALM_HALF_LENGTH, layout.PALM_HALF_WIDTH
+            ):
+                ok = False  # the hand above the fingers
+                break
+        if ok:
             return True
     return False
 
 
 def _clear_of_receptacles(task: TaskSpec, spec: ObjectSpec, x: float, y: float) -> bool:
-    r = spec.footprint_radius + layout.STAGING_GAP
+    r = spec.footprint_radius + layout.RECEPTACLE_GAP
     for rec in task.receptacles:
         cx, cy = rec.center
         if rec.kind == "basket":
@@ -78,8 +111,10 @@ def _clear_of_receptacles(task: TaskSpec, spec: ObjectSpec, x: float, y: float) 
     return True
 
 
-def _sample(task: TaskSpec, rng: np.random.Generator) -> list[tuple[str, tuple[float, float, float, float]]] | None:
-    placed: list[tuple[float, float, float]] = []
+def _sample(
+    task: TaskSpec, rng: np.random.Generator
+) -> list[tuple[str, tuple[float, float, float, float]]] | None:
+    placed: list[tuple[float, float, float, float]] = []
     poses: dict[str, tuple[float, float, float, float]] = {}
     # Largest first: they are the hardest to fit.
     for spec in sorted(task.objects, key=lambda o: -o.footprint_radius):
@@ -91,7 +126,10 @@ def _sample(task: TaskSpec, rng: np.random.Generator) -> list[tuple[str, tuple[f
             dist = float(layout.distance_to_base(np.array([x, y])))
             if not layout.REACH_MIN <= dist <= layout.REACH_MAX:
                 continue
-            if any(np.hypot(x - ox, y - oy) < r + orad + layout.STAGING_GAP for ox, oy, orad in placed):
+            if any(
+                np.hypot(x - ox, y - oy) < r + orad + layout.STAGING_GAP
+                for ox, oy, orad, _ in placed
+            ):
                 continue
             if not _clear_of_receptacles(task, spec, x, y):
                 continue
@@ -102,13 +140,13 @@ def _sample(task: TaskSpec, rng: np.random.Generator) -> list[tuple[str, tuple[f
             for other in poses:
                 o = task.object(other)
                 ox, oy, _, oyaw = poses[other]
-                rest = [p for p in placed if (p[0], p[1]) != (ox, oy)] + [(x, y, r)]
+                rest = [p for p in placed if (p[0], p[1]) != (ox, oy)] + [(x, y, r, spec.height)]
                 if not _grasp_clear(o, ox, oy, oyaw, rest):
                     ok = False
                     break
             if not ok:
                 continue
-            placed.append((x, y, r))
+            placed.append((x, y, r, spec.height))
             poses[spec.name] = (x, y, layout.TABLE_TOP_Z + spec.height / 2, yaw)
             break
         else:
@@ -116,10 +154,14 @@ def _sample(task: TaskSpec, rng: np.random.Generator) -> list[tuple[str, tuple[f
     return [(o.name, poses[o.name]) for o in task.objects]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def initial_condition(task: TaskSpec, index: int) -> InitialCondition:
     """The ``index``-th initial condition of ``task`` (0 to 49), the same on every run."""
-    if not isinstance(index, (int, np.integer)) or isinstance(index, bool) or not 0 <= index < N_INITIAL_CONDITIONS:
+    if (
+        not isinstance(index, (int, np.integer))
+        or isinstance(index, bool)
+        or not 0 <= index < N_INITIAL_CONDITIONS
+    ):
         raise TrialIndexError(
             f"trial index {index!r} is out of range: task {task.id!r} has initial conditions 0 to {N_INITIAL_CONDITIONS - 1}"
         )

@@ -43,7 +43,7 @@ def _quiet_robosuite() -> None:
         sys.modules["robosuite.macros_private"] = private
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scene_xml(task: TaskSpec) -> str:
     """The task's MJCF, assembled from robosuite's models (cached per process)."""
     _quiet_robosuite()
@@ -61,22 +61,37 @@ def scene_xml(task: TaskSpec) -> str:
     robot.add_gripper(gripper_factory("PandaGripper", idn="0_right"), robot.eef_name["right"])
     robot.set_base_xpos(robot.base_xpos_offset["table"](layout.TABLE_FULL_SIZE[0]))
 
-    arena = TableArena(table_full_size=layout.TABLE_FULL_SIZE, table_offset=(0, 0, layout.TABLE_TOP_Z))
+    arena = TableArena(
+        table_full_size=layout.TABLE_FULL_SIZE, table_offset=(0, 0, layout.TABLE_TOP_Z)
+    )
     arena.set_origin([0, 0, 0])
     for name, pos, xyaxes in _camera_poses():
         arena.worldbody.append(
-            new_element("camera", name=name, pos=array_to_string(pos), xyaxes=array_to_string(xyaxes), fovy="50")
+            new_element(
+                "camera",
+                name=name,
+                pos=array_to_string(pos),
+                xyaxes=array_to_string(xyaxes),
+                fovy="50",
+            )
         )
 
     receptacles = []
     for rec in task.receptacles:
         model = basket_model(rec) if rec.kind == "basket" else plate_model(rec)
         body = model.get_obj()
-        body.set("pos", array_to_string((rec.center[0], rec.center[1], layout.TABLE_TOP_Z + rec.rim_height / 2)))
+        body.set(
+            "pos",
+            array_to_string(
+                (rec.center[0], rec.center[1], layout.TABLE_TOP_Z + rec.rim_height / 2)
+            ),
+        )
         receptacles.append(model)
     objects = [object_model(obj) for obj in task.objects]
 
-    world = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=receptacles + objects)
+    world = ManipulationTask(
+        mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=receptacles + objects
+    )
     option = world.root.find("option")
     if option is not None:
         option.set("timestep", "0.002")
@@ -94,7 +109,7 @@ def _camera_poses() -> list[tuple[str, tuple[float, float, float], tuple[float, 
     return [("front", tuple(front_pos), front_axes), ("top", top_pos, top_axes)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiled_model(task: TaskSpec):  # -> mujoco.MjModel
     import mujoco
 
@@ -155,7 +170,8 @@ class Scene:
         self.obj_qadr = {o.name: int(m.jnt_qposadr[jid(f"{o.name}_joint0")]) for o in task.objects}
         self.obj_dadr = {o.name: int(m.jnt_dofadr[jid(f"{o.name}_joint0")]) for o in task.objects}
         self.obj_body = {
-            o.name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{o.name}_root") for o in task.objects
+            o.name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{o.name}_root")
+            for o in task.objects
         }
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
         self.eef_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
@@ -197,7 +213,8 @@ class Scene:
     def object_pose(self, name: str) -> ObjectPose:
         a = self.obj_qadr[name]
         q = self.data.qpos
-        return ObjectPose(tuple(float(v) for v in q[a : a + 3]), tuple(float(v) for v in q[a + 3 : a + 7]))  # type: ignore[arg-type]
+        x, y, z, qw, qx, qy, qz = (float(v) for v in q[a : a + 7])
+        return ObjectPose((x, y, z), (qw, qx, qy, qz))
 
     def object_world_points(self, name: str) -> np.ndarray:
         """The object's conservative hull points in the world frame, from the MuJoCo state."""
@@ -230,7 +247,10 @@ class Scene:
         pts = self.object_world_points(name)
         bottom = float(pts[:, 2].min())
         for rec in self.task.receptacles:
-            if rec_contains(rec, pts[:, :2]) and bottom <= layout.TABLE_TOP_Z + rec.rim_height + 0.05:
+            if (
+                rec_contains(rec, pts[:, :2])
+                and bottom <= layout.TABLE_TOP_Z + rec.rim_height + 0.05
+            ):
                 return rec.name
         return None
 

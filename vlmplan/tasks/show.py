@@ -1,6 +1,6 @@
 """Write the two views and the state text of one initial condition.
 
-    python -m vlmplan.tasks.show --env cube_easy --trial 0 --out DIR
+python -m vlmplan.tasks.show --env cube_easy --trial 0 --out DIR
 """
 
 from __future__ import annotations
@@ -39,7 +39,9 @@ def show(env: str, trial: int, out: Path, width: int = 640, height: int = 480) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vlmplan.tasks.show", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m vlmplan.tasks.show", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--env", required=True, help="task id, e.g. cube_easy")
     parser.add_argument("--trial", type=int, default=0, help="initial condition, 0 to 49")
     parser.add_argument("--out", type=Path, required=True, help="directory to write into")

@@ -40,7 +40,11 @@ class ObjectSpec:
     @property
     def footprint_radius(self) -> float:
         """Radius of the smallest upright circle around the footprint, at any yaw."""
-        return 0.5 * float(np.hypot(self.size[0], self.size[1])) if self.shape == "box" else 0.5 * max(self.size[0], self.size[1])
+        return (
+            0.5 * float(np.hypot(self.size[0], self.size[1]))
+            if self.shape == "box"
+            else 0.5 * max(self.size[0], self.size[1])
+        )
 
     def hull_points(self, n: int = 24) -> np.ndarray:
         """Points in the object's frame whose convex hull contains the object (conservative)."""
@@ -54,7 +58,10 @@ class ObjectSpec:
         ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * inflate
         if self.shape == "cylinder":
             levels = [(-sz, 1.0), (sz, 1.0)]
-            pts = [np.column_stack([ring[:, 0] * sx, ring[:, 1] * sy, np.full(n, z)]) for z, _ in levels]
+            pts = [
+                np.column_stack([ring[:, 0] * sx, ring[:, 1] * sy, np.full(n, z)])
+                for z, _ in levels
+            ]
             return np.concatenate(pts)
         if self.shape == "capsule":
             r, half_len = sy, sx - sy
@@ -62,7 +69,9 @@ class ObjectSpec:
             for cx in (-half_len, half_len):
                 for zf in np.linspace(-1.0, 1.0, 5):
                     rr = r * np.sqrt(max(0.0, 1 - zf * zf)) * inflate / np.cos(np.pi / 10)
-                    pts.append(np.column_stack([cx + ring[:, 0] * rr, ring[:, 1] * rr, np.full(n, zf * r)]))
+                    pts.append(
+                        np.column_stack([cx + ring[:, 0] * rr, ring[:, 1] * rr, np.full(n, zf * r)])
+                    )
             return np.concatenate(pts)
         # sphere / ellipsoid: latitude rings, each circumscribed, plus the poles.
         pts = [np.array([[0.0, 0.0, -sz], [0.0, 0.0, sz]])]
@@ -70,8 +79,16 @@ class ObjectSpec:
         lat_inflate = 1.0 / np.cos(np.pi / (2 * lat_n))
         for lat in np.linspace(-np.pi / 2, np.pi / 2, lat_n + 1)[1:-1]:
             c = np.cos(lat) * lat_inflate
-            pts.append(np.column_stack([ring[:, 0] * sx * c, ring[:, 1] * sy * c, np.full(n, np.sin(lat) * sz)]))
-        pts.append(np.column_stack([ring[:, 0] * sx * lat_inflate, ring[:, 1] * sy * lat_inflate, np.zeros(n)]))
+            pts.append(
+                np.column_stack(
+                    [ring[:, 0] * sx * c, ring[:, 1] * sy * c, np.full(n, np.sin(lat) * sz)]
+                )
+            )
+        pts.append(
+            np.column_stack(
+                [ring[:, 0] * sx * lat_inflate, ring[:, 1] * sy * lat_inflate, np.zeros(n)]
+            )
+        )
         return np.concatenate(pts)
 
 
@@ -92,7 +109,9 @@ class Receptacle:
         """Which of the points ``xy`` (…, 2) lie within the inner boundary shrunk by ``margin``."""
         d = np.asarray(xy, dtype=float) - np.asarray(self.center)
         if self.kind == "basket":
-            return (np.abs(d[..., 0]) <= self.half_size[0] - margin) & (np.abs(d[..., 1]) <= self.half_size[1] - margin)
+            return (np.abs(d[..., 0]) <= self.half_size[0] - margin) & (
+                np.abs(d[..., 1]) <= self.half_size[1] - margin
+            )
         return np.hypot(d[..., 0], d[..., 1]) <= self.radius - margin
 
     def describe(self) -> str:
@@ -133,7 +152,9 @@ class TaskSpec:
         for rec in self.receptacles:
             if rec.name == name:
                 return rec
-        raise KeyError(f"unknown receptacle {name!r}; known: {', '.join(r.name for r in self.receptacles)}")
+        raise KeyError(
+            f"unknown receptacle {name!r}; known: {', '.join(r.name for r in self.receptacles)}"
+        )
 
     def prompt_path(self) -> str:
         from importlib.resources import files

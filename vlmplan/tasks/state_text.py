@@ -24,7 +24,9 @@ def state_text(scene: Scene) -> str:
             f"size along x and y ({_num(spec.size[0])}, {_num(spec.size[1])}), yaw {_num(pose.yaw)}"
         )
     lines.extend(rec.describe() for rec in scene.task.receptacles)
-    lines.append(f"The robot is holding {scene.held}." if scene.held else "The robot is holding nothing.")
+    lines.append(
+        f"The robot is holding {scene.held}." if scene.held else "The robot is holding nothing."
+    )
     return "\n".join(lines)
 
 

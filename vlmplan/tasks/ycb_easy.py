@@ -12,7 +12,15 @@ from vlmplan.tasks import register_task
 from vlmplan.tasks.common import BASKET, YCB, YCB_EASY_RULES
 from vlmplan.tasks.spec import TaskSpec
 
-OBJECTS = ("master_chef_can", "tomato_soup_can", "tuna_fish_can", "baseball", "lemon", "rubiks_cube", "orange")
+OBJECTS = (
+    "master_chef_can",
+    "tomato_soup_can",
+    "tuna_fish_can",
+    "baseball",
+    "lemon",
+    "rubiks_cube",
+    "orange",
+)
 
 YCB_EASY = register_task(
     TaskSpec(

@@ -1,0 +1,88 @@
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from vlmplan.motion.kinematics import kinematics_for, top_down_pose
+from vlmplan.motion.timing import DEFAULT_LIMITS, SegmentTimer
+from vlmplan.tasks import get_task
+from vlmplan.tasks.scene import HOME_QPOS, Scene
+
+
+@pytest.fixture(scope="module")
+def scene_kin():
+    task = get_task("ycb_medium")
+    return Scene(task), kinematics_for(task)
+
+
+def test_fk_matches_mujoco(scene_kin):
+    scene, kin = scene_kin
+    rng = np.random.default_rng(0)
+    qs = rng.uniform(kin.lower, kin.upper, size=(20, 7))
+    poses = kin.fk(qs)
+    for q, pose in zip(qs, poses, strict=False):
+        scene.set_arm(q)
+        mujoco.mj_kinematics(scene.model, scene.data)
+        np.testing.assert_allclose(pose[:3, 3], scene.data.site_xpos[scene.tcp_site], atol=1e-6)
+        np.testing.assert_allclose(
+            pose[:3, :3], scene.data.site_xmat[scene.tcp_site].reshape(3, 3), atol=1e-6
+        )
+
+
+def test_ik_agrees_with_mujoco_forward_kinematics(scene_kin):
+    scene, kin = scene_kin
+    targets = []
+    for x in (-0.35, -0.2, 0.0):
+        for y in (-0.35, 0.0, 0.3):
+            for z, yaw in ((0.85, 0.3), (1.05, -1.2)):
+                targets.append(top_down_pose(np.array([x, y, z]), yaw))
+    targets = np.stack(targets)
+    result = kin.solve_with_restarts(targets, HOME_QPOS, restart_all=True)
+    assert result.ok.all()
+    assert np.all(result.q >= kin.lower - 1e-9) and np.all(result.q <= kin.upper + 1e-9)
+    for q, target in zip(result.q, targets, strict=False):
+        scene.set_arm(q)
+        mujoco.mj_kinematics(scene.model, scene.data)
+        pos = scene.data.site_xpos[scene.tcp_site]
+        rot = scene.data.site_xmat[scene.tcp_site].reshape(3, 3)
+        assert np.linalg.norm(pos - target[:3, 3]) < 1e-3
+        angle = np.arccos(np.clip((np.trace(rot.T @ target[:3, :3]) - 1) / 2, -1, 1))
+        assert angle < 0.01
+
+
+def test_ik_reports_unreachable(scene_kin):
+    _, kin = scene_kin
+    far = top_down_pose(np.array([0.6, 0.6, 0.85]), 0.0)[None]
+    assert not kin.solve_with_restarts(far, HOME_QPOS).ok[0]
+
+
+def test_ik_is_deterministic(scene_kin):
+    _, kin = scene_kin
+    t = np.stack([top_down_pose(np.array([-0.1, 0.2, 0.9]), 0.7)])
+    a, b = kin.solve_with_restarts(t, HOME_QPOS), kin.solve_with_restarts(t, HOME_QPOS)
+    assert a.q.tobytes() == b.q.tobytes()
+
+
+def test_ruckig_segments_respect_limits_and_stay_on_the_line():
+    timer = SegmentTimer()
+    rng = np.random.default_rng(1)
+    lim = DEFAULT_LIMITS
+    for _ in range(5):
+        qa, qb = rng.uniform(-1.5, 1.5, 7), rng.uniform(-1.5, 1.5, 7)
+        seg = timer.segment(qa, qb)
+        assert seg.duration > 0
+        ts = np.linspace(0.0, seg.duration, 400)
+        samples = [seg.at(t) for t in ts]
+        pos = np.array([s[0] for s in samples])
+        vel = np.array([s[1] for s in samples])
+        acc = np.array([s[2] for s in samples])
+        np.testing.assert_allclose(pos[0], qa, atol=1e-9)
+        np.testing.assert_allclose(pos[-1], qb, atol=1e-6)
+        assert np.all(np.abs(vel) <= lim.velocity * (1 + 1e-6) + 1e-9)
+        assert np.all(np.abs(acc) <= lim.acceleration * (1 + 1e-6) + 1e-9)
+        jerk = np.diff(acc, axis=0) / np.diff(ts)[:, None]
+        assert np.all(np.abs(jerk) <= lim.jerk * 1.05 + 1e-6)
+        # Phase synchronisation: every sample lies on the straight line from qa to qb.
+        s = (pos - qa) @ (qb - qa) / np.dot(qb - qa, qb - qa)
+        np.testing.assert_allclose(pos, qa + s[:, None] * (qb - qa), atol=1e-6)

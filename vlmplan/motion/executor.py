@@ -1,0 +1,657 @@
+"""The pick/place executor: plan a collision-checked, Ruckig-timed motion, then execute it, or
+reject the action before any motion with the scene exactly as it was.
+
+Every action is simulated on the live scene from a snapshot; a rejection restores the snapshot
+bit for bit. Grasps are top-down. The held object moves rigidly with the hand; a released
+object settles under MuJoCo physics and its resting pose is read back (``docs/motion.md``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from vlmplan.motion.collision import Collision, CollisionWorld
+from vlmplan.motion.kinematics import PandaKinematics, kinematics_for, top_down_pose
+from vlmplan.motion.timing import Segment, SegmentTimer, TimingError
+from vlmplan.tasks import layout
+from vlmplan.tasks.sampling import grasp_yaw_candidates
+from vlmplan.tasks.scene import Scene, quat_to_mat
+
+log = logging.getLogger(__name__)
+
+TRAVEL_Z = layout.TABLE_TOP_Z + 0.28  # TCP height for moves between objects
+APPROACH_CLEARANCE = 0.10  # above the grasp or release pose, when TRAVEL_Z is out of reach
+GRASP_DEPTH = layout.GRASP_DEPTH
+RELEASE_GAP = 0.003  # a released object's lowest point above its support
+FINGER_MARGIN = 0.01  # open fingers clear a narrow object by this much on each side
+RELEASE_OPENING = 0.006  # and open this much beyond it to let go
+MAX_HALF_OPENING = 0.04
+TIP_BELOW_TCP = 0.005  # the pads' lowest point below the TCP
+SWEEP_STEP = 0.008  # m: no point of the arm moves further between two collision checks
+VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
+VERTICAL_TOL = 0.004  # m the hand may stray from the vertical line between levels
+GRIPPER_ACTUATION_S = 0.5  # robot time to close or open the gripper
+SETTLE_MAX_STEPS = 300
+SETTLE_MIN_STEPS = 20
+SETTLE_SPEED = 0.01  # m/s: everything below this counts as at rest
+SLIDE_TOL = 0.02  # m a released object may move while settling
+TIP_TOL = 0.35  # rad of extra tilt while settling
+PUSH_TOL = 0.01  # m another object may be moved by a release
+LAUNCH_SPEED = 3.0  # m/s: an object this fast after a release is a solver glitch
+THETA_LIMIT = 3.15  # the prompts give theta in [-3.14, 3.14]
+
+
+class MotionStackError(RuntimeError):
+    """The simulator or the motion stack failed (not the plan): the trial becomes invalid."""
+
+
+@dataclass(frozen=True)
+class ActionOutcome:
+    """What happened to one action: executed or rejected, and why, in words for the planner."""
+
+    success: bool
+    feedback: str
+    robot_s: float = 0.0  # duration of the executed trajectories
+    motion_s: float = 0.0  # wall time spent planning and checking
+    system_error: bool = False  # the motion stack itself failed: the trial is invalid
+
+
+@dataclass
+class _Grip:
+    """How the held object sits in the hand."""
+
+    obj: str
+    tcp_to_obj: np.ndarray  # 4x4, object pose in the TCP frame
+    half_opening: float
+    suction: bool
+
+
+@dataclass
+class _Plan:
+    segments: list[Segment] = field(default_factory=list)
+
+    @property
+    def duration(self) -> float:
+        return sum(s.duration for s in self.segments)
+
+
+def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, pos
+    return out
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mat_to_quat(rot: np.ndarray) -> np.ndarray:
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, rot.reshape(-1))
+    return quat
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3f}"
+
+
+class Rejected(Exception):
+    """Internal: the action cannot be done; the message is the planner's feedback."""
+
+
+class MotionExecutor:
+    """Executes ``pick`` and ``place`` on a :class:`Scene`."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        kinematics: PandaKinematics | None = None,
+        timer: SegmentTimer | None = None,
+    ):
+        self.scene = scene
+        self.kin = kinematics or kinematics_for(scene.task)
+        self.timer = timer or SegmentTimer()
+        self.world = CollisionWorld(scene)
+        self.grip: _Grip | None = None
+        m = scene.model
+        self._joint_ids = [
+            m.joint(n).id
+            for n in (
+                "robot0_joint1",
+                "robot0_joint2",
+                "robot0_joint3",
+                "robot0_joint4",
+                "robot0_joint5",
+                "robot0_joint6",
+                "robot0_joint7",
+            )
+        ]
+        self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
+        self._frozen_dadr = np.concatenate([scene.arm_dadr, scene.finger_dadr])
+
+    def reset(self) -> None:
+        """Forget the grip; call after ``scene.reset``."""
+        self.grip = None
+        self.world.physics_mode()
+
+    # -- public API ----------------------------------------------------------------------------
+    def execute(
+        self, name: str, objects: Sequence[str], params: Mapping[str, float]
+    ) -> ActionOutcome:
+        """Run one primitive action as the planner wrote it."""
+        if name == "pick":
+            if len(objects) != 1 or params:
+                return ActionOutcome(
+                    False, "pick takes exactly one object and no parameters: pick(['obj'], {})"
+                )
+            return self.pick(objects[0])
+        if name == "place":
+            if len(objects) != 1:
+                return ActionOutcome(
+                    False,
+                    "place takes exactly one object: place(['obj'], {'x': .., 'y': .., 'theta': ..})",
+                )
+            missing = [k for k in ("x", "y", "theta") if k not in params]
+            extra = sorted(set(params) - {"x", "y", "theta"})
+            if missing or extra:
+                what = (f"missing {', '.join(missing)}" if missing else "") + (
+                    "; " if missing and extra else ""
+                )
+                what += f"unknown parameter {', '.join(extra)}" if extra else ""
+                return ActionOutcome(False, f"place needs exactly x, y and theta: {what}")
+            return self.place(objects[0], params["x"], params["y"], params["theta"])
+        return ActionOutcome(False, f"unknown action {name!r}: the robot can only pick and place")
+
+    def pick(self, obj: str) -> ActionOutcome:
+        return self._run(lambda: self._pick(obj))
+
+    def place(self, obj: str, x: float, y: float, theta: float) -> ActionOutcome:
+        return self._run(lambda: self._place(obj, float(x), float(y), float(theta)))
+
+    # -- the frame around every action ---------------------------------------------------------
+    def _run(self, body) -> ActionOutcome:
+        start = time.perf_counter()
+        snap = self.scene.snapshot()
+        grip = self.grip
+        try:
+            feedback, robot_s = body()
+            return ActionOutcome(True, feedback, robot_s, time.perf_counter() - start)
+        except Rejected as why:
+            self._restore(snap, grip)
+            return ActionOutcome(False, str(why), 0.0, time.perf_counter() - start)
+        except (MotionStackError, TimingError, FloatingPointError, np.linalg.LinAlgError) as err:
+            self._restore(snap, grip)
+            log.warning("motion stack failure: %s", err)
+            return ActionOutcome(
+                False, f"motion stack failure: {err}", 0.0, time.perf_counter() - start, True
+            )
+        except Exception as err:  # a bug or a library fault is never the planner's doing
+            self._restore(snap, grip)
+            log.exception("internal error in the executor")
+            return ActionOutcome(
+                False,
+                f"internal error in the motion stack: {type(err).__name__}: {err}",
+                0.0,
+                time.perf_counter() - start,
+                True,
+            )
+
+    def _restore(self, snap, grip: _Grip | None) -> None:
+        self.world.physics_mode()
+        self.scene.restore(snap)
+        self.grip = grip
+
+    # -- pick ----------------------------------------------------------------------------------
+    def _pick(self, obj: str) -> tuple[str, float]:
+        scene = self.scene
+        if obj not in scene.obj_qadr:
+            raise Rejected(
+                f"unknown object '{obj}'; the objects are: {', '.join(scene.task.object_names)}"
+            )
+        if scene.held is not None:
+            raise Rejected(f"already holding {scene.held}; place it before picking {obj}")
+        spec = scene.task.object(obj)
+        pts = scene.object_world_points(obj)
+        pose = scene.object_pose(obj)
+        center = np.asarray(pose.pos)
+        top = float(pts[:, 2].max())
+        height = top - float(pts[:, 2].min())
+        suction = spec.width >= 2 * MAX_HALF_OPENING
+        if suction:
+            half_open, grasp_z = MAX_HALF_OPENING, top + TIP_BELOW_TCP - 0.001
+        else:
+            half_open = min(MAX_HALF_OPENING, spec.width / 2 + FINGER_MARGIN)
+            grasp_z = top - min(GRASP_DEPTH, 0.5 * height)
+        grasp_xyz = np.array([center[0], center[1], grasp_z])
+        yaws = self._grasp_yaws(obj, pose.yaw)
+        q0 = scene.arm_q()
+        candidates = self._approach_candidates(grasp_xyz, yaws, q0)
+        if not candidates:
+            raise Rejected(
+                f"{obj} is unreachable at ({_fmt(center[0])}, {_fmt(center[1])}): no top-down arm configuration reaches it"
+            )
+        last: Rejected | None = None
+        for _, vertical in candidates:
+            try:
+                plan = self._pick_motion(obj, q0, vertical, half_open, suction)
+            except Rejected as why:
+                last = why
+                self.scene.set_arm(q0)
+                self.scene.set_fingers(MAX_HALF_OPENING)
+                continue
+            return f"picked {obj}", plan.duration + GRIPPER_ACTUATION_S
+        assert last is not None
+        raise last
+
+    def _grasp_yaws(self, obj: str, obj_yaw: float) -> list[float]:
+        """Closing-axis yaws that grip the object across a side that fits, each with its twin
+        (the hand turned half a turn), so the wrist can take whichever its limits allow."""
+        yaws = []
+        for b in grasp_yaw_candidates(self.scene.task.object(obj), obj_yaw):
+            yaws += [_wrap(b), _wrap(b + math.pi)]
+        return yaws
+
+    def _approach_candidates(self, xyz: np.ndarray, yaws: list[float], q0: np.ndarray):
+        """For each yaw that IK reaches: the vertical path from the grasp pose up to the travel
+        height, as joint waypoints (bottom first), best candidate first."""
+        poses = [top_down_pose(xyz, yaw) for yaw in yaws]
+        return [(yaws[i], path) for i, path in self._vertical_paths(poses, q0, xyz)]
+
+    def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+        """IK above each pose (seeded from q0), then at levels down to the pose every
+        VERTICAL_STEP, all in one batch seeded from the candidate's above solution, so the
+        hand moves on a straight vertical line between the levels."""
+        found = self._above_solutions(low_poses, q0, xyz)
+        if not found:
+            return []
+        targets, seeds, owners = [], [], []
+        for i, q_above in found:
+            pose = low_poses[i]
+            top_z = float(self._above_z_used)
+            n = max(2, math.ceil((top_z - pose[2, 3]) / VERTICAL_STEP) + 1)
+            for z in np.linspace(pose[2, 3], top_z, n):
+                level = pose.copy()
+                level[2, 3] = z
+                targets.append(level)
+                seeds.append(q_above)
+                owners.append(i)
+        sol = self.kin.solve(np.stack(targets), np.stack(seeds))
+        owners_arr = np.asarray(owners)
+        out = []
+        for i, _ in found:
+            rows = np.flatnonzero(owners_arr == i)
+            path = self._straighten(sol.q[rows], low_poses[i]) if sol.ok[rows].all() else None
+            if (
+                path is None
+            ):  # a hard case (near the base, a joint at its limit): walk level by level
+                path = self._walk_down(
+                    low_poses[i], sol.q[rows[-1]] if sol.ok[rows[-1]] else seeds[rows[-1]]
+                )
+            if path is not None:
+                out.append((i, path))
+        out.sort(
+            key=lambda c: float(np.abs(c[1][-1] - q0).sum() + np.abs(c[1][0] - c[1][-1]).sum())
+        )
+        return out
+
+    def _walk_down(self, pose: np.ndarray, q_top: np.ndarray) -> np.ndarray | None:
+        """Solve the vertical levels one at a time from the top, each seeded by the one above."""
+        top_z = float(self._above_z_used)
+        n = max(2, math.ceil((top_z - pose[2, 3]) / (VERTICAL_STEP / 2)) + 1)
+        path = [q_top]
+        for z in np.linspace(top_z, pose[2, 3], n)[1:]:
+            level = pose.copy()
+            level[2, 3] = z
+            sol = self.kin.solve(level[None], path[-1][None])
+            if not sol.ok[0]:
+                return None
+            path.append(sol.q[0])
+        return self._straighten(np.stack(path[::-1]), pose)
+
+    def _straighten(self, path: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
+        """Subdivide pieces whose joint-space midpoint strays from the vertical line through
+        ``pose`` (the Panda is redundant: big joint changes near the base can bow the path)."""
+        for _ in range(5):
+            mids = 0.5 * (path[:-1] + path[1:])
+            stray = np.hypot(*(self.kin.fk(mids)[:, :2, 3] - pose[:2, 3]).T)
+            bad = np.flatnonzero(stray > VERTICAL_TOL)
+            if bad.size == 0:
+                return path
+            targets = []
+            for k in bad:
+                level = pose.copy()
+                level[2, 3] = 0.5 * (
+                    self.kin.fk(path[k])[0, 2, 3] + self.kin.fk(path[k + 1])[0, 2, 3]
+                )
+                targets.append(level)
+            sol = self.kin.solve(np.stack(targets), mids[bad])
+            if not sol.ok.all():
+                return None
+            path = np.insert(path, bad + 1, sol.q, axis=0)
+        return None
+
+    def _above_solutions(
+        self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray
+    ) -> list[tuple[int, np.ndarray]]:
+        """IK above each pose, at the travel height, or just above the pose where that fails."""
+        heights = (max(TRAVEL_Z, xyz[2] + APPROACH_CLEARANCE), xyz[2] + APPROACH_CLEARANCE)
+        for z in heights:
+            targets = []
+            for pose in low_poses:
+                above = pose.copy()
+                above[2, 3] = z
+                targets.append(above)
+            sol = self.kin.solve_with_restarts(np.stack(targets), q0, rng_seed=_target_seed(xyz))
+            found = [(i, sol.q[i]) for i in range(len(low_poses)) if sol.ok[i]]
+            if found:
+                self._above_z_used = z
+                return found
+        return []
+
+    def _pick_motion(self, obj, q0, vertical, half_open, suction) -> _Plan:
+        scene = self.scene
+        plan = _Plan()
+        scene.set_fingers(half_open)
+        self._sweep(
+            plan, np.stack([q0, vertical[-1]]), held=None, allowed=None, doing=f"moving above {obj}"
+        )
+        self._sweep(
+            plan, vertical[::-1], held=None, allowed=obj, doing=f"descending to grasp {obj}"
+        )
+        spec = scene.task.object(obj)
+        scene.set_fingers(MAX_HALF_OPENING if suction else spec.width / 2)
+        mujoco.mj_kinematics(scene.model, scene.data)
+        tcp = self._tcp_pose()
+        obj_pose = self._object_pose_matrix(obj)
+        self.grip = _Grip(obj, np.linalg.inv(tcp) @ obj_pose, half_open, suction)
+        scene.held = obj
+        self._sweep(plan, vertical, held=obj, allowed=None, doing=f"lifting {obj}")
+        self.world.physics_mode()
+        return plan
+
+    # -- place ---------------------------------------------------------------------------------
+    def _place(self, obj: str, x: float, y: float, theta: float) -> tuple[str, float]:
+        scene = self.scene
+        task = scene.task
+        if obj not in scene.obj_qadr:
+            raise Rejected(
+                f"unknown object '{obj}'; the objects are: {', '.join(task.object_names)}"
+            )
+        if scene.held is None:
+            raise Rejected(f"not holding {obj}; pick it before placing it")
+        if scene.held != obj:
+            raise Rejected(f"not holding {obj}: the robot is holding {scene.held}")
+        lo, hi = task.place_range
+        for key, value, (a, b) in (
+            ("x", x, (lo, hi)),
+            ("y", y, (lo, hi)),
+            ("theta", theta, (-THETA_LIMIT, THETA_LIMIT)),
+        ):
+            if not math.isfinite(value) or not a <= value <= b:
+                raise Rejected(f"parameter out of range: {key}={value} is outside [{a:g}, {b:g}]")
+        assert self.grip is not None
+        grip = self.grip
+        # Where the object would be released: upright as it hangs, at yaw theta.
+        held_pose = self._object_pose_matrix(obj)
+        held_yaw = math.atan2(held_pose[1, 0], held_pose[0, 0])
+        spec = task.object(obj)
+        variants = (
+            [0.0, math.pi]
+            if spec.shape not in ("sphere", "cylinder")
+            else [k * math.pi / 2 for k in range(4)]
+        )
+        local_pts = spec.hull_points()
+        support, where = self._support_height(obj, x, y, theta, held_pose)
+        candidates = []
+        for v in variants:
+            rot = _rot_z(_wrap(theta + v - held_yaw)) @ held_pose[:3, :3]
+            pts = local_pts @ rot.T
+            z = support + RELEASE_GAP - float(pts[:, 2].min())
+            obj_target = _pose(np.array([x, y, z]), rot)
+            tcp_target = obj_target @ np.linalg.inv(grip.tcp_to_obj)
+            candidates.append((obj_target, tcp_target))
+        # The object at its release pose must not overlap anything.
+        self._check_release_clear(obj, candidates[0][0], x, y, where)
+        q0 = scene.arm_q()
+        solved = self._release_candidates(candidates, q0)
+        if not solved:
+            raise Rejected(
+                f"{obj} is unreachable at ({_fmt(x)}, {_fmt(y)}): no top-down arm configuration reaches it"
+            )
+        last: Rejected | None = None
+        for obj_target, vertical in solved:
+            try:
+                plan = self._place_motion(obj, q0, vertical, obj_target, x, y)
+            except Rejected as why:
+                last = why
+                self._restore_hold(q0, grip)
+                continue
+            return f"placed {obj} at ({_fmt(x)}, {_fmt(y)})", plan.duration + GRIPPER_ACTUATION_S
+        assert last is not None
+        raise last
+
+    def _restore_hold(self, q0: np.ndarray, grip: _Grip) -> None:
+        self.scene.set_arm(q0)
+        self.scene.set_fingers(
+            MAX_HALF_OPENING if grip.suction else self.scene.task.object(grip.obj).width / 2
+        )
+        self.scene.held = grip.obj
+        self.grip = grip
+        self._carry()
+
+    def _support_height(
+        self, obj: str, x: float, y: float, theta: float, held_pose: np.ndarray
+    ) -> tuple[float, str]:
+        """The surface under the object's footprint at (x, y): a receptacle's floor or the table."""
+        spec = self.scene.task.object(obj)
+        yaw = math.atan2(held_pose[1, 0], held_pose[0, 0])
+        rot = _rot_z(_wrap(theta - yaw)) @ held_pose[:3, :3]
+        xy = (spec.hull_points() @ rot.T)[:, :2] + np.array([x, y])
+        for rec in self.scene.task.receptacles:
+            if bool(np.all(rec.contains_xy(xy))):
+                return layout.TABLE_TOP_Z + rec.floor, f"in the {rec.name}"
+            if bool(np.any(rec.contains_xy(xy, margin=-rec.wall))):
+                raise Rejected(
+                    f"{obj} would land on the rim of the {rec.name} at ({_fmt(x)}, {_fmt(y)}): "
+                    f"its footprint is not fully inside"
+                )
+        return layout.TABLE_TOP_Z, "on the table"
+
+    def _check_release_clear(
+        self, obj: str, obj_target: np.ndarray, x: float, y: float, where: str
+    ) -> None:
+        scene = self.scene
+        snap_obj = scene.data.qpos[scene.obj_qadr[obj] : scene.obj_qadr[obj] + 7].copy()
+        self._set_object_matrix(obj, obj_target)
+        self.world.check_mode(held=obj)
+        # Only the object matters here: move the robot's geoms out of the way by ignoring them.
+        hit = self._object_collision(obj)
+        scene.data.qpos[scene.obj_qadr[obj] : scene.obj_qadr[obj] + 7] = snap_obj
+        if hit is not None:
+            other = hit.obstacle
+            if other.startswith("the "):
+                raise Rejected(f"{obj} would collide with {other} at ({_fmt(x)}, {_fmt(y)})")
+            raise Rejected(f"{obj} would overlap {other} at ({_fmt(x)}, {_fmt(y)})")
+
+    def _object_collision(self, obj: str) -> Collision | None:
+        m, d = self.scene.model, self.scene.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        mask = self.world.object_geoms[obj]
+        worst = None
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.dist >= -0.0005:
+                continue
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if mask[g1] or mask[g2]:
+                other = g2 if mask[g1] else g1
+                if self.world.robot_geoms[other]:
+                    continue
+                if worst is None or -c.dist > worst.depth:
+                    worst = Collision(obj, self.world.geom_label[other], float(-c.dist))
+        return worst
+
+    def _release_candidates(self, candidates, q0: np.ndarray):
+        found = self._vertical_paths([tcp for _, tcp in candidates], q0, candidates[0][1][:3, 3])
+        return [(candidates[i][0], path) for i, path in found]
+
+    def _place_motion(self, obj, q0, vertical, obj_target, x, y) -> _Plan:
+        scene = self.scene
+        grip = self.grip
+        assert grip is not None
+        plan = _Plan()
+        carry = f"carrying {obj} to ({_fmt(x)}, {_fmt(y)})"
+        self._sweep(plan, np.stack([q0, vertical[-1]]), held=obj, allowed=None, doing=carry)
+        self._sweep(plan, vertical[::-1], held=obj, allowed=None, doing=f"lowering {obj}")
+        # Release: the object becomes an obstacle; the fingers open and the hand lifts away.
+        scene.held = None
+        self.grip = None
+        spec = scene.task.object(obj)
+        scene.set_fingers(
+            MAX_HALF_OPENING
+            if grip.suction
+            else min(MAX_HALF_OPENING, spec.width / 2 + RELEASE_OPENING)
+        )
+        self._sweep(plan, vertical, held=None, allowed=obj, doing=f"retreating from {obj}")
+        self._settle(obj, obj_target, x, y)
+        return plan
+
+    def _settle(self, obj: str, obj_target: np.ndarray, x: float, y: float) -> None:
+        """Let the released object come to rest under physics, with the robot held still."""
+        scene = self.scene
+        m, d = scene.model, scene.data
+        self.world.physics_mode()
+        before = {name: np.array(scene.object_pose(name).pos) for name in scene.task.object_names}
+        tilt0 = scene.object_pose(obj).tilt
+        frozen_q = d.qpos[self._frozen_qadr].copy()
+        d.qvel[:] = 0.0
+        d.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(m, d)
+        for step in range(SETTLE_MAX_STEPS):
+            mujoco.mj_step(m, d)
+            d.qpos[self._frozen_qadr] = frozen_q
+            d.qvel[self._frozen_dadr] = 0.0
+            if step >= SETTLE_MIN_STEPS and step % 5 == 0:
+                speed = max(
+                    float(np.linalg.norm(d.qvel[scene.obj_dadr[n] : scene.obj_dadr[n] + 3]))
+                    for n in before
+                )
+                if not math.isfinite(speed):
+                    raise MotionStackError(
+                        "the simulation became unstable (non-finite velocities) after a release"
+                    )
+                if speed > LAUNCH_SPEED:
+                    raise MotionStackError(
+                        f"an object was launched at {speed:.1f} m/s after a release (solver glitch)"
+                    )
+                if speed < SETTLE_SPEED:
+                    break
+        if not np.all(np.isfinite(d.qpos)):
+            raise MotionStackError(
+                "the simulation became unstable (non-finite state) after a release"
+            )
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        after = scene.object_pose(obj)
+        slid = float(np.hypot(after.pos[0] - obj_target[0, 3], after.pos[1] - obj_target[1, 3]))
+        if after.tilt - tilt0 > TIP_TOL:
+            raise Rejected(f"{obj} would tip over after release at ({_fmt(x)}, {_fmt(y)})")
+        if slid > SLIDE_TOL:
+            raise Rejected(
+                f"{obj} would slide {slid * 100:.0f} cm after release at ({_fmt(x)}, {_fmt(y)})"
+            )
+        for name, pos in before.items():
+            if (
+                name != obj
+                and float(np.linalg.norm(np.asarray(scene.object_pose(name).pos) - pos)) > PUSH_TOL
+            ):
+                raise Rejected(f"placing {obj} at ({_fmt(x)}, {_fmt(y)}) would push {name}")
+
+    # -- sweeping a segment ----------------------------------------------------------------------
+    def _sweep(
+        self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str
+    ) -> None:
+        """Time the joint path and collision-check it densely, piece by piece."""
+        segment = self.timer.path(path)
+        plan.segments.append(segment)
+        scene = self.scene
+        self.world.check_mode(held)
+        try:
+            for qa, qb in zip(path[:-1], path[1:], strict=False):
+                n = self._samples(qa, qb, held)
+                delta = qb - qa
+                for k in range(1, n + 1):
+                    scene.set_arm(qa + delta * (k / n))
+                    if held is not None:
+                        self._carry()
+                    hit = self.world.first_collision(allowed)
+                    if hit is not None:
+                        raise Rejected(self._collision_message(hit, doing))
+        finally:
+            self.world.physics_mode()
+
+    def _samples(self, qa: np.ndarray, qb: np.ndarray, held: str | None) -> int:
+        """Enough samples that no point of the arm (or held object) moves more than SWEEP_STEP:
+        a point at distance r from joint i's axis moves at most r |dq_i|."""
+        m, d = self.scene.model, self.scene.data
+        extent = 0.12  # the hand and fingers beyond the TCP
+        if held is not None:
+            spec = self.scene.task.object(held)
+            extent += spec.footprint_radius + spec.height
+        reach = np.zeros(7)
+        for q in (qa, qb):
+            self.scene.set_arm(q)
+            mujoco.mj_kinematics(m, d)
+            tcp = d.site_xpos[self.scene.tcp_site]
+            for i, j in enumerate(self._joint_ids):
+                reach[i] = max(reach[i], float(np.linalg.norm(tcp - d.xanchor[j])) + extent)
+        travel = float(np.sum(reach * np.abs(qb - qa)))
+        return max(1, math.ceil(travel / SWEEP_STEP))
+
+    @staticmethod
+    def _collision_message(hit: Collision, doing: str) -> str:
+        return f"collision between {hit.mover} and {hit.obstacle} while {doing}"
+
+    # -- frames ----------------------------------------------------------------------------------
+    def _tcp_pose(self) -> np.ndarray:
+        d = self.scene.data
+        return _pose(
+            d.site_xpos[self.scene.tcp_site].copy(),
+            d.site_xmat[self.scene.tcp_site].reshape(3, 3).copy(),
+        )
+
+    def _object_pose_matrix(self, obj: str) -> np.ndarray:
+        a = self.scene.obj_qadr[obj]
+        q = self.scene.data.qpos
+        return _pose(q[a : a + 3].copy(), quat_to_mat(q[a + 3 : a + 7]))
+
+    def _set_object_matrix(self, obj: str, pose: np.ndarray) -> None:
+        self.scene.set_object_pose(obj, pose[:3, 3], _mat_to_quat(pose[:3, :3]))
+
+    def _carry(self) -> None:
+        """Move the held object rigidly with the hand."""
+        grip = self.grip
+        assert grip is not None
+        mujoco.mj_kinematics(self.scene.model, self.scene.data)
+        self._set_object_matrix(grip.obj, self._tcp_pose() @ grip.tcp_to_obj)
+
+
+def _target_seed(xyz: np.ndarray) -> int:
+    """A restart seed derived from the target itself: the same action always restarts alike."""
+    return (
+        int.from_bytes(np.round(np.asarray(xyz, dtype=float), 6).tobytes()[:8], "little")
+        & 0x7FFFFFFF
+    )

@@ -1,0 +1,196 @@
+"""Panda kinematics with pytorch-kinematics, built from the scene's own MJCF.
+
+The chain runs from robosuite's ``robot0_base`` to the gripper's grip site (the TCP), taken from
+the very XML the simulator compiles, so IK and MuJoCo agree. IK is damped least squares on the
+chain's Jacobian, batched over targets and restarts on the CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmplan.tasks.scene import ROBOT_BASE_BODY, TCP_SITE, TaskSpec, compiled_model, scene_xml
+
+POS_TOL = 5e-4  # m (the tests ask IK and MuJoCo to agree within 1 mm)
+ROT_TOL = 4e-3  # rad (and 0.01 rad)
+NULL_GAIN = 0.2
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray  # (B, 7)
+    ok: np.ndarray  # (B,) bool
+    pos_err: np.ndarray  # (B,)
+    rot_err: np.ndarray  # (B,)
+
+
+def top_down_pose(xyz: np.ndarray, yaw: float) -> np.ndarray:
+    """A TCP pose pointing straight down, the fingers' closing axis at ``yaw`` about world z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    # Columns: TCP x, y, z in the world. z points down; the Panda's fingers close along TCP x.
+    rot = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = xyz
+    return pose
+
+
+class PandaKinematics:
+    """Forward and inverse kinematics of the scene's Panda (world frame in, world frame out)."""
+
+    def __init__(self, task: TaskSpec) -> None:
+        import pytorch_kinematics as pk
+        import torch
+
+        torch.set_num_threads(
+            1
+        )  # small batches: threads cost more than they give, and vary results
+        self.torch = torch
+        full = pk.build_chain_from_mjcf(scene_xml(task), body=ROBOT_BASE_BODY)
+        self.chain = pk.SerialChain(full, TCP_SITE).to(dtype=torch.float64)
+        limits = np.asarray(self.chain.get_joint_limits(), dtype=float)
+        self.lower, self.upper = limits[0], limits[1]
+        model = compiled_model(task)
+        import mujoco
+
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        base = model.body(ROBOT_BASE_BODY).id
+        self.base_pos = data.xpos[base].copy()
+        self.base_rot = data.xmat[base].reshape(3, 3).copy()
+        self._lower_t = torch.tensor(self.lower)
+        self._upper_t = torch.tensor(self.upper)
+
+    # -- frames ------------------------------------------------------------------------------
+    def _to_base(self, poses_world: np.ndarray) -> np.ndarray:
+        out = np.empty_like(poses_world)
+        out[:, :3, :3] = self.base_rot.T @ poses_world[:, :3, :3]
+        out[:, :3, 3] = (poses_world[:, :3, 3] - self.base_pos) @ self.base_rot
+        out[:, 3] = (0, 0, 0, 1)
+        return out
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """TCP poses (B, 4, 4) in the world for joint vectors (B, 7)."""
+        q = np.atleast_2d(q)
+        m = (
+            self.chain.forward_kinematics(self.torch.as_tensor(q, dtype=self.torch.float64))
+            .get_matrix()
+            .numpy()
+        )
+        out = np.empty_like(m)
+        out[:, :3, :3] = self.base_rot @ m[:, :3, :3]
+        out[:, :3, 3] = m[:, :3, 3] @ self.base_rot.T + self.base_pos
+        out[:, 3] = (0, 0, 0, 1)
+        return out
+
+    # -- inverse kinematics ------------------------------------------------------------------
+    def solve(
+        self,
+        targets_world: np.ndarray,
+        seeds: np.ndarray,
+        max_iter: int = 60,
+        damping: float = 0.01,
+    ) -> IKResult:
+        """Damped least squares from each seed to each target; (B, 4, 4) and (B, 7).
+
+        Stops when every row has converged or stalled (an unreachable target stops improving),
+        so one hopeless candidate does not cost the whole iteration budget.
+        """
+        torch = self.torch
+        target = torch.as_tensor(self._to_base(np.asarray(targets_world, dtype=float)))
+        q = torch.as_tensor(np.clip(seeds, self.lower, self.upper), dtype=torch.float64).clone()
+        seed_t = q.clone()
+        t_pos, t_rot = target[:, :3, 3], target[:, :3, :3]
+        eye = (damping**2) * torch.eye(6, dtype=torch.float64)
+        history: list = []
+        pos_err = rot_err = done = None
+        self.last_iterations = 0
+        for it in range(max_iter):
+            jac, pose = self.chain.jacobian(q, ret_eef_pose=True)
+            e_pos = t_pos - pose[:, :3, 3]
+            e_rot = 0.5 * torch.linalg.cross(pose[:, :3, :3], t_rot, dim=1).sum(
+                dim=2
+            )  # sum_i r_i x t_i
+            pos_err, rot_err = e_pos.norm(dim=1), e_rot.norm(dim=1)
+            done = (pos_err < POS_TOL) & (rot_err < ROT_TOL)
+            score = pos_err + 0.1 * rot_err
+            history.append(score)
+            stalled = torch.zeros_like(done)
+            if it >= 16:
+                stalled = score > 0.9 * history[-8]
+            self.last_iterations = it + 1
+            if bool((done | stalled).all()):
+                break
+            err = torch.cat([e_pos, e_rot], dim=1).unsqueeze(2)
+            dq = self._dls_step(jac, err, eye, seed_t - q)
+            # A joint pinned at a limit and pushed past it drops out of that row's step.
+            blocked = ((q <= self._lower_t + 1e-9) & (dq < 0)) | (
+                (q >= self._upper_t - 1e-9) & (dq > 0)
+            )
+            if bool(blocked.any()):
+                dq = self._dls_step(
+                    jac * (~blocked).unsqueeze(1), err, eye, (seed_t - q) * (~blocked)
+                )
+            scale = (dq.abs().max(dim=1, keepdim=True).values / 0.4).clamp(
+                min=1.0
+            )  # at most 0.4 rad a step
+            dq = torch.where(done.unsqueeze(1), torch.zeros_like(dq), dq / scale)
+            q = torch.clamp(q + dq, self._lower_t, self._upper_t)
+        assert pos_err is not None and rot_err is not None and done is not None
+        return IKResult(
+            q.numpy().copy(), done.numpy().copy(), pos_err.numpy().copy(), rot_err.numpy().copy()
+        )
+
+    def _dls_step(self, jac, err, eye, toward_seed):
+        """Damped least-squares step on the task, plus a pull towards the seed in the null
+        space: of the redundant Panda's many solutions, the one near the seed (continuity)."""
+        jt = jac.transpose(1, 2)
+        pinv = jt @ self.torch.linalg.inv(jac @ jt + eye)
+        task = (pinv @ err).squeeze(2)
+        null = toward_seed.unsqueeze(2) - pinv @ (jac @ toward_seed.unsqueeze(2))
+        return task + NULL_GAIN * null.squeeze(2)
+
+    def solve_with_restarts(
+        self,
+        targets_world: np.ndarray,
+        seed: np.ndarray,
+        restarts: int = 6,
+        rng_seed: int = 0,
+        restart_all: bool = False,
+    ) -> IKResult:
+        """Solve from ``seed``; where the seed fails (every target, or with ``restart_all`` any
+        target), the missed targets get ``restarts`` random seeds each, in one batch."""
+        targets_world = np.asarray(targets_world, dtype=float)
+        n = targets_world.shape[0]
+        first = self.solve(targets_world, np.repeat(seed[None], n, axis=0))
+        missing = np.flatnonzero(~first.ok)
+        if first.ok.any() and not restart_all or missing.size == 0 or restarts == 0:
+            return first
+        rng = np.random.Generator(np.random.PCG64(rng_seed))
+        seeds = rng.uniform(self.lower, self.upper, size=(missing.size * restarts, 7))
+        # Keep the wrist roughly pointing down: blend random seeds towards the given one.
+        seeds = 0.5 * seeds + 0.5 * seed
+        second = self.solve(np.repeat(targets_world[missing], restarts, axis=0), seeds)
+        q, ok = first.q.copy(), first.ok.copy()
+        pos_err, rot_err = first.pos_err.copy(), first.rot_err.copy()
+        for k, idx in enumerate(missing):
+            block = slice(k * restarts, (k + 1) * restarts)
+            hits = np.flatnonzero(second.ok[block])
+            if hits.size:
+                cand = second.q[block][hits]
+                best = hits[int(np.argmin(np.abs(cand - seed).sum(axis=1)))]
+                q[idx], ok[idx] = second.q[block][best], True
+                pos_err[idx], rot_err[idx] = (
+                    second.pos_err[block][best],
+                    second.rot_err[block][best],
+                )
+        return IKResult(q, ok, pos_err, rot_err)
+
+
+@functools.cache
+def kinematics_for(task: TaskSpec) -> PandaKinematics:
+    """One chain per task and process (building it parses the MJCF, about 1 s)."""
+    return PandaKinematics(task)
