@@ -81,7 +81,10 @@ class CollisionWorld:
 
     def first_collision(self, allowed_object: str | None = None) -> Collision | None:
         """Collide the current configuration (positions already set) and report the deepest
-        mover-obstacle penetration, ignoring the fingers touching ``allowed_object``."""
+        mover-obstacle penetration, ignoring the fingers touching ``allowed_object``.
+
+        (No contact margins: MuJoCo's box-box routine reports bogus depths with a margin when
+        boxes touch, so clearances cannot be read off safely; sweeps step at a fixed stride.)"""
         m, d = self.scene.model, self.scene.data
         mujoco.mj_kinematics(m, d)
         mujoco.mj_collision(m, d)
@@ -97,14 +100,8 @@ class CollisionWorld:
         for i in hits:
             g1, g2 = int(geoms[i, 0]), int(geoms[i, 1])
             mover, obstacle = (g1, g2) if m.geom_conaffinity[g1] else (g2, g1)
-            if (
-                allowed_object is not None
-                and self.finger_geoms[mover]
-                and self.object_geoms[allowed_object][obstacle]
-            ):
+            if allowed_object is not None and self.finger_geoms[mover] and self.object_geoms[allowed_object][obstacle]:
                 continue
             if worst is None or -dist[i] > worst.depth:
-                worst = Collision(
-                    self.geom_label[mover], self.geom_label[obstacle], float(-dist[i])
-                )
+                worst = Collision(self.geom_label[mover], self.geom_label[obstacle], float(-dist[i]))
         return worst

@@ -320,21 +320,32 @@ class MotionExecutor:
             path.append(sol.q[0])
         return self._straighten(np.stack(path[::-1]), pose)
 
+    def _tcp_xyz(self, qs: np.ndarray) -> np.ndarray:
+        """TCP positions for joint vectors, by MuJoCo's forward kinematics (the arm is restored)."""
+        m, d = self.scene.model, self.scene.data
+        keep = self.scene.arm_q()
+        out = np.empty((len(qs), 3))
+        for k, q in enumerate(qs):
+            self.scene.set_arm(q)
+            mujoco.mj_kinematics(m, d)
+            out[k] = d.site_xpos[self.scene.tcp_site]
+        self.scene.set_arm(keep)
+        return out
+
     def _straighten(self, path: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
         """Subdivide pieces whose joint-space midpoint strays from the vertical line through
         ``pose`` (the Panda is redundant: big joint changes near the base can bow the path)."""
         for _ in range(5):
             mids = 0.5 * (path[:-1] + path[1:])
-            stray = np.hypot(*(self.kin.fk(mids)[:, :2, 3] - pose[:2, 3]).T)
+            ends = self._tcp_xyz(path)
+            stray = np.hypot(*(self._tcp_xyz(mids)[:, :2] - pose[:2, 3]).T)
             bad = np.flatnonzero(stray > VERTICAL_TOL)
             if bad.size == 0:
                 return path
             targets = []
             for k in bad:
                 level = pose.copy()
-                level[2, 3] = 0.5 * (
-                    self.kin.fk(path[k])[0, 2, 3] + self.kin.fk(path[k + 1])[0, 2, 3]
-                )
+                level[2, 3] = 0.5 * (ends[k, 2] + ends[k + 1, 2])
                 targets.append(level)
             sol = self.kin.solve(np.stack(targets), mids[bad])
             if not sol.ok.all():
@@ -581,17 +592,16 @@ class MotionExecutor:
                 raise Rejected(f"placing {obj} at ({_fmt(x)}, {_fmt(y)}) would push {name}")
 
     # -- sweeping a segment ----------------------------------------------------------------------
-    def _sweep(
-        self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str
-    ) -> None:
-        """Time the joint path and collision-check it densely, piece by piece."""
+    def _sweep(self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str) -> None:
+        """Time the joint path and collision-check it piece by piece, densely enough that no
+        point of the movers travels more than SWEEP_STEP between two checks."""
         segment = self.timer.path(path)
         plan.segments.append(segment)
         scene = self.scene
         self.world.check_mode(held)
         try:
             for qa, qb in zip(path[:-1], path[1:], strict=False):
-                n = self._samples(qa, qb, held)
+                n = max(1, math.ceil(self._travel_bound(qa, qb, held) / SWEEP_STEP))
                 delta = qb - qa
                 for k in range(1, n + 1):
                     scene.set_arm(qa + delta * (k / n))
@@ -603,8 +613,8 @@ class MotionExecutor:
         finally:
             self.world.physics_mode()
 
-    def _samples(self, qa: np.ndarray, qb: np.ndarray, held: str | None) -> int:
-        """Enough samples that no point of the arm (or held object) moves more than SWEEP_STEP:
+    def _travel_bound(self, qa: np.ndarray, qb: np.ndarray, held: str | None) -> float:
+        """An upper bound on how far any point of the arm (or held object) moves from qa to qb:
         a point at distance r from joint i's axis moves at most r |dq_i|."""
         m, d = self.scene.model, self.scene.data
         extent = 0.12  # the hand and fingers beyond the TCP
@@ -618,8 +628,7 @@ class MotionExecutor:
             tcp = d.site_xpos[self.scene.tcp_site]
             for i, j in enumerate(self._joint_ids):
                 reach[i] = max(reach[i], float(np.linalg.norm(tcp - d.xanchor[j])) + extent)
-        travel = float(np.sum(reach * np.abs(qb - qa)))
-        return max(1, math.ceil(travel / SWEEP_STEP))
+        return float(np.sum(reach * np.abs(qb - qa)))
 
     @staticmethod
     def _collision_message(hit: Collision, doing: str) -> str:

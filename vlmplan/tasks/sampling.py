@@ -53,7 +53,7 @@ def _disc_hits_rect(
 def grasp_yaw_candidates(spec: ObjectSpec, yaw: float) -> list[float]:
     """Closing-axis yaws a top-down grasp may use (the executor tries the same ones)."""
     if spec.shape in ("sphere", "cylinder"):
-        return [k * np.pi / 4 for k in range(4)]
+        return [0.0, np.pi / 2]
     if spec.shape == "box" and abs(spec.size[0] - spec.size[1]) < 1e-6:
         return [yaw, yaw + np.pi / 2]
     if spec.shape == "box" and spec.size[0] < spec.size[1]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +48,11 @@ class ObjectSpec:
         )
 
     def hull_points(self, n: int = 24) -> np.ndarray:
-        """Points in the object's frame whose convex hull contains the object (conservative)."""
+        """Points in the object's frame whose convex hull contains the object (conservative).
+        Computed once per object and size; the array is read-only."""
+        return _hull_points(self, n)
+
+    def _make_hull_points(self, n: int) -> np.ndarray:
         sx, sy, sz = (0.5 * s for s in self.size)
         if self.shape == "box":
             corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
@@ -90,6 +95,13 @@ class ObjectSpec:
             )
         )
         return np.concatenate(pts)
+
+
+@functools.lru_cache(maxsize=None)
+def _hull_points(spec: ObjectSpec, n: int) -> np.ndarray:
+    pts = spec._make_hull_points(n)
+    pts.setflags(write=False)
+    return pts
 
 
 @dataclass(frozen=True)

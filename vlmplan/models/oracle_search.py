@@ -1,0 +1,188 @@
+"""The oracle's privileged search: an order that satisfies every rule, and placements that the
+motion planner accepts, found by simulating the whole plan on a scratch copy of the scene."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmplan.motion.executor import MotionExecutor
+from vlmplan.parsing import Action
+from vlmplan.tasks import layout
+from vlmplan.tasks.rules import (
+    Adjacent,
+    AllBefore,
+    Before,
+    In,
+    LogicalSequence,
+    NotAdjacent,
+    NotFirst,
+    PlaceEvent,
+    PlaceOnce,
+    RightAfter,
+    Rule,
+)
+from vlmplan.tasks.scene import Scene, footprint
+from vlmplan.tasks.spec import Receptacle, TaskSpec
+
+GRID_STEP = 0.012  # m between candidate placements
+WALL_MARGIN = 0.004  # m kept between a footprint and a receptacle's inner boundary
+MAX_PLACE_TRIES = 30  # simulated attempts per object before the oracle gives up on it
+THETAS = (0.0, math.pi / 2, math.pi / 4, -math.pi / 4)
+STAGING_CENTRE = (0.5 * (layout.STAGING_X[0] + layout.STAGING_X[1]), 0.0)
+
+
+def target_receptacles(task: TaskSpec) -> dict[str, str]:
+    """Where each object must end: its ``in`` rule, else the task's first receptacle."""
+    targets = {name: task.receptacles[0].name for name in task.object_names}
+    for rule in task.rules:
+        if isinstance(rule, In):
+            targets[rule.a] = rule.receptacle
+    return targets
+
+
+def _dead(rule: Rule, seq: LogicalSequence) -> bool:
+    """True when no extension of this partial sequence can satisfy the rule."""
+    if isinstance(rule, (Before, NotAdjacent, NotFirst, AllBefore, PlaceOnce)):
+        return rule.violated(seq)
+    order = seq.order
+    if isinstance(rule, Adjacent):
+        ia, ib = seq.index(rule.a), seq.index(rule.b)
+        if ia is not None and ib is not None:
+            return abs(ia - ib) != 1
+        placed = ia if ia is not None else ib
+        return placed is not None and placed != len(order) - 1
+    if isinstance(rule, RightAfter):
+        ia, ib = seq.index(rule.a), seq.index(rule.b)
+        if ib is not None:
+            return ia is None or ib != ia + 1
+        return ia is not None and ia != len(order) - 1
+    return False
+
+
+def find_order(
+    task: TaskSpec, prefix: Sequence[PlaceEvent], remaining: Sequence[str], first: str | None = None
+) -> list[str] | None:
+    """An order of ``remaining`` that, after ``prefix``, satisfies every rule (depth first, in
+    the task's object order, so the answer is deterministic). ``first`` must come first."""
+    targets = target_receptacles(task)
+    names = task.object_names
+    rules = task.rules
+
+    def seq_of(order: list[str]) -> LogicalSequence:
+        return LogicalSequence.from_events([*prefix, *(PlaceEvent(o, targets[o]) for o in order)], names)
+
+    def dfs(order: list[str], left: list[str]) -> list[str] | None:
+        seq = seq_of(order)
+        if any(_dead(rule, seq) for rule in rules):
+            return None
+        if not left:
+            return order if not any(rule.violated(seq) for rule in rules) else None
+        for obj in left:
+            if first is not None and not order and obj != first:
+                continue
+            found = dfs([*order, obj], [o for o in left if o != obj])
+            if found is not None:
+                return found
+        return None
+
+    return dfs([], list(remaining))
+
+
+@dataclass
+class OraclePlan:
+    actions: list[Action]
+    complete: bool  # every object ends in its receptacle (as simulated)
+    note: str = ""
+
+
+class OracleSearch:
+    """Plans on a scratch scene; the live scene is only read."""
+
+    def __init__(self, task: TaskSpec) -> None:
+        self.task = task
+        self.scratch = Scene(task)
+        self.executor = MotionExecutor(self.scratch)
+
+    def _copy_from(self, live: MotionExecutor) -> None:
+        self.scratch.data.qpos[:] = live.scene.data.qpos
+        self.scratch.data.qvel[:] = live.scene.data.qvel
+        self.scratch.held = live.scene.held
+        self.executor.grip = live.grip
+        import mujoco
+
+        mujoco.mj_forward(self.scratch.model, self.scratch.data)
+
+    def plan(self, live: MotionExecutor, executed: Sequence[PlaceEvent]) -> OraclePlan:
+        """A full plan from the live state, given the placements executed so far."""
+        self._copy_from(live)
+        task, scene = self.task, self.scratch
+        targets = target_receptacles(task)
+        done = {o for o in task.object_names if scene.receptacle_of(o) == targets[o] and o != scene.held}
+        remaining = [o for o in task.object_names if o not in done]
+        order = find_order(task, executed, remaining, first=scene.held)
+        note = ""
+        if order is None:
+            order = ([scene.held] if scene.held else []) + [o for o in remaining if o != scene.held]
+            note = "no order satisfies every rule from here; placing the rest anyway"
+        actions: list[Action] = []
+        for obj in order:
+            if scene.held != obj:
+                outcome = self.executor.pick(obj)
+                if not outcome.success:
+                    return OraclePlan(actions, False, f"cannot pick {obj}: {outcome.feedback}")
+                actions.append(Action("pick", (obj,), {}))
+            placed = self._place_somewhere(obj, task.receptacle(targets[obj]))
+            if placed is None:
+                return OraclePlan(actions, False, f"found no placement for {obj} in the {targets[obj]}")
+            actions.append(placed)
+        return OraclePlan(actions, True, note)
+
+    def _place_somewhere(self, obj: str, rec: Receptacle) -> Action | None:
+        """The first candidate the motion planner accepts; rejections for overlap are cheap
+        (before any IK), so only the costly ones count against MAX_PLACE_TRIES."""
+        costly = 0
+        for x, y, theta in self._candidates(obj, rec):
+            x, y, theta = round(x, 3), round(y, 3), round(theta, 3)
+            outcome = self.executor.place(obj, x, y, theta)
+            if outcome.success:
+                return Action("place", (obj,), {"x": x, "y": y, "theta": theta})
+            if outcome.motion_s > 0.002:
+                costly += 1
+                if costly >= MAX_PLACE_TRIES:
+                    break
+        return None
+
+    def _candidates(self, obj: str, rec: Receptacle) -> list[tuple[float, float, float]]:
+        """Placements whose footprint fits inside the receptacle and does not surely overlap an
+        object already there, packed from the rim inwards (so later objects still find room).
+        The motion planner has the last word on each."""
+        scene = self.scratch
+        spec = self.task.object(obj)
+        others = [
+            (np.asarray(scene.object_pose(o.name).pos[:2]), 0.5 * o.width)
+            for o in self.task.objects
+            if o.name != obj and scene.held != o.name and scene.receptacle_of(o.name) == rec.name
+        ]
+        cx, cy = rec.center
+        ext = rec.half_size if rec.kind == "basket" else (rec.radius, rec.radius)
+        gx, gy = np.meshgrid(np.arange(cx - ext[0], cx + ext[0] + 1e-9, GRID_STEP),
+                             np.arange(cy - ext[1], cy + ext[1] + 1e-9, GRID_STEP), indexing="ij")
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        inscribed = 0.5 * spec.width
+        out = []
+        for theta in THETAS[: 1 if spec.shape in ("sphere", "cylinder") else len(THETAS)]:
+            local = footprint(spec, 0.0, 0.0, theta)
+            inside = np.all(rec.contains_xy(grid[:, None, :] + local[None], margin=WALL_MARGIN), axis=1)
+            ok = inside.copy()
+            for centre, radius in others:
+                ok &= np.hypot(*(grid - centre).T) >= inscribed + radius
+            for x, y in grid[ok]:
+                # Far from the staging area first: what stands there later must stay graspable.
+                far = math.hypot(x - STAGING_CENTRE[0], y - STAGING_CENTRE[1])
+                out.append((-round(far, 6), math.atan2(y - cy, x - cx), float(x), float(y), theta))
+        out.sort()
+        return [(x, y, t) for _, _, x, y, t in out]
