@@ -1,7 +1,7 @@
 """The Hydra entry point: ``python -m vlmplan [overrides]``; ``-m`` sweeps.
 
-One job is one scenario (task x model) and planner. Until the planning loop lands, a job
-renders the initial conditions it would run (views and state text) into its output folder.
+One job is one scenario (task x model) and planner: it runs the trials, prints the scenario's
+metrics and where the records are.
 """
 
 from __future__ import annotations
@@ -20,27 +20,26 @@ log = logging.getLogger("vlmplan")
 register_configs()
 
 
-def run_job(cfg: DictConfig, out_dir: Path) -> list[Path]:
-    from vlmplan.tasks.show import show
-
-    written: list[Path] = []
-    for index in range(cfg.trials):
-        written += show(cfg.env.id, index, out_dir, cfg.render.width, cfg.render.height)
-    return written
-
-
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    try:
-        validate(cfg)
-    except ConfigError as err:
-        log.error("bad configuration: %s", err)
-        sys.exit(2)
     from hydra.core.hydra_config import HydraConfig
 
+    from vlmplan.models.base import ModelConfigError
+    from vlmplan.run import format_metrics, prepare_model, run_scenario
+
+    try:
+        validate(cfg)
+        model = prepare_model(cfg)
+    except (ConfigError, ModelConfigError) as err:
+        log.error("bad configuration: %s", err)
+        sys.exit(2)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    written = run_job(cfg, out_dir)
-    log.info("%s: wrote %d files to %s", cfg.env.id, len(written), out_dir)
+    result = run_scenario(cfg, out_dir, model)
+    name = f"{cfg.env.id}/{cfg.model.id}/{cfg.planner.id}"
+    print(f"{name}: {format_metrics(result.metrics)}")
+    print(
+        f"records: {out_dir / 'trials'} (trial.json and the PNGs sent, per trial); scenario: {out_dir / 'scenario.json'}"
+    )
 
 
 if __name__ == "__main__":

@@ -48,11 +48,15 @@ def _num(v: float) -> str:
 _NAME = r"[A-Za-z_][A-Za-z0-9_]*"
 # One action: name ( [ 'obj', ... ] , { 'key': number, ... } ) with either quote style.
 _ACTION_RE = re.compile(
-    r"(?P<name>" + _NAME + r")\s*\(\s*\[(?P<objs>[^\[\]]{0,500})\]\s*,?\s*(?:\{(?P<params>[^{}]{0,500})\})?\s*\)"
+    r"(?P<name>"
+    + _NAME
+    + r")\s*\(\s*\[(?P<objs>[^\[\]]{0,500})\]\s*,?\s*(?:\{(?P<params>[^{}]{0,500})\})?\s*\)"
 )
 _OBJ_RE = re.compile(r"""^\s*(?:'([^'\\]{1,100})'|"([^"\\]{1,100})"|(""" + _NAME + r"""))\s*$""")
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
-_PARAM_RE = re.compile(r"""^\s*['"]?(""" + _NAME + r""")['"]?\s*:\s*['"]?(""" + _NUMBER + r""")['"]?\s*$""")
+_PARAM_RE = re.compile(
+    r"""^\s*['"]?(""" + _NAME + r""")['"]?\s*:\s*['"]?(""" + _NUMBER + r""")['"]?\s*$"""
+)
 _FULL_PLAN_RE = re.compile(r"""["']Full[ _]?Plan["']\s*:\s*\[""", re.IGNORECASE)
 
 
@@ -80,7 +84,9 @@ def _parse_action(text: str) -> Action:
                 raise PlanParseError(f"bad parameter {part.strip()[:60]!r} in {text[:120]!r}")
             value = float(pm.group(2))
             if not math.isfinite(value):
-                raise PlanParseError(f"parameter {pm.group(1)} is not a finite number in {text[:120]!r}")
+                raise PlanParseError(
+                    f"parameter {pm.group(1)} is not a finite number in {text[:120]!r}"
+                )
             params[pm.group(1)] = value
     return Action(name, tuple(objects), params)
 
@@ -102,7 +108,9 @@ def _plan_strings_from_json(text: str) -> list[str] | None:
             obj = None
         if isinstance(obj, dict):
             for key, value in obj.items():
-                if isinstance(key, str) and re.fullmatch(r"full[ _]?plan", key.strip(), re.IGNORECASE):
+                if isinstance(key, str) and re.fullmatch(
+                    r"full[ _]?plan", key.strip(), re.IGNORECASE
+                ):
                     if isinstance(value, list) and all(isinstance(v, str) for v in value):
                         return value
                     raise PlanParseError('"Full Plan" is not a list of action strings')
@@ -118,7 +126,12 @@ def _plan_strings_from_regex(text: str) -> list[str] | None:
         return None
     body = text[m.end() :]
     items = []
-    for am in re.finditer(r"""(?P<q>["'])(?P<act>""" + _NAME + r"""\s*\((?:(?!(?P=q)).){0,1200}?\))(?P=q)|(?P<end>\])""", body):
+    for am in re.finditer(
+        r"""(?P<q>["'])(?P<act>"""
+        + _NAME
+        + r"""\s*\((?:(?!(?P=q)).){0,1200}?\))(?P=q)|(?P<end>\])""",
+        body,
+    ):
         if am.group("end"):
             break
         items.append(am.group("act"))

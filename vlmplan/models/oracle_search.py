@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -73,7 +73,9 @@ def find_order(
     rules = task.rules
 
     def seq_of(order: list[str]) -> LogicalSequence:
-        return LogicalSequence.from_events([*prefix, *(PlaceEvent(o, targets[o]) for o in order)], names)
+        return LogicalSequence.from_events(
+            [*prefix, *(PlaceEvent(o, targets[o]) for o in order)], names
+        )
 
     def dfs(order: list[str], left: list[str]) -> list[str] | None:
         seq = seq_of(order)
@@ -97,6 +99,9 @@ class OraclePlan:
     actions: list[Action]
     complete: bool  # every object ends in its receptacle (as simulated)
     note: str = ""
+    # After each simulated action: (state bytes, placements so far) -> index of the next action.
+    # The simulation is deterministic, so a live run that follows the plan meets these states.
+    checkpoints: list[tuple[bytes, tuple[PlaceEvent, ...], int]] = field(default_factory=list)
 
 
 class OracleSearch:
@@ -121,7 +126,9 @@ class OracleSearch:
         self._copy_from(live)
         task, scene = self.task, self.scratch
         targets = target_receptacles(task)
-        done = {o for o in task.object_names if scene.receptacle_of(o) == targets[o] and o != scene.held}
+        done = {
+            o for o in task.object_names if scene.receptacle_of(o) == targets[o] and o != scene.held
+        }
         remaining = [o for o in task.object_names if o not in done]
         order = find_order(task, executed, remaining, first=scene.held)
         note = ""
@@ -129,17 +136,30 @@ class OracleSearch:
             order = ([scene.held] if scene.held else []) + [o for o in remaining if o != scene.held]
             note = "no order satisfies every rule from here; placing the rest anyway"
         actions: list[Action] = []
+        events = list(executed)
+        checkpoints: list[tuple[bytes, tuple[PlaceEvent, ...], int]] = []
         for obj in order:
             if scene.held != obj:
                 outcome = self.executor.pick(obj)
                 if not outcome.success:
-                    return OraclePlan(actions, False, f"cannot pick {obj}: {outcome.feedback}")
+                    return OraclePlan(
+                        actions, False, f"cannot pick {obj}: {outcome.feedback}", checkpoints
+                    )
                 actions.append(Action("pick", (obj,), {}))
+                checkpoints.append((scene.state_bytes(), tuple(events), len(actions)))
             placed = self._place_somewhere(obj, task.receptacle(targets[obj]))
             if placed is None:
-                return OraclePlan(actions, False, f"found no placement for {obj} in the {targets[obj]}")
+                return OraclePlan(
+                    actions,
+                    False,
+                    f"found no placement for {obj} in the {targets[obj]}",
+                    checkpoints,
+                )
             actions.append(placed)
-        return OraclePlan(actions, True, note)
+            pos = scene.object_pose(obj).pos
+            events.append(PlaceEvent(obj, scene.logical_receptacle_of_point((pos[0], pos[1]))))
+            checkpoints.append((scene.state_bytes(), tuple(events), len(actions)))
+        return OraclePlan(actions, True, note, checkpoints)
 
     def _place_somewhere(self, obj: str, rec: Receptacle) -> Action | None:
         """The first candidate the motion planner accepts; rejections for overlap are cheap
@@ -169,14 +189,19 @@ class OracleSearch:
         ]
         cx, cy = rec.center
         ext = rec.half_size if rec.kind == "basket" else (rec.radius, rec.radius)
-        gx, gy = np.meshgrid(np.arange(cx - ext[0], cx + ext[0] + 1e-9, GRID_STEP),
-                             np.arange(cy - ext[1], cy + ext[1] + 1e-9, GRID_STEP), indexing="ij")
+        gx, gy = np.meshgrid(
+            np.arange(cx - ext[0], cx + ext[0] + 1e-9, GRID_STEP),
+            np.arange(cy - ext[1], cy + ext[1] + 1e-9, GRID_STEP),
+            indexing="ij",
+        )
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
         inscribed = 0.5 * spec.width
         out = []
         for theta in THETAS[: 1 if spec.shape in ("sphere", "cylinder") else len(THETAS)]:
             local = footprint(spec, 0.0, 0.0, theta)
-            inside = np.all(rec.contains_xy(grid[:, None, :] + local[None], margin=WALL_MARGIN), axis=1)
+            inside = np.all(
+                rec.contains_xy(grid[:, None, :] + local[None], margin=WALL_MARGIN), axis=1
+            )
             ok = inside.copy()
             for centre, radius in others:
                 ok &= np.hypot(*(grid - centre).T) >= inscribed + radius

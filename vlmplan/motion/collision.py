@@ -100,8 +100,14 @@ class CollisionWorld:
         for i in hits:
             g1, g2 = int(geoms[i, 0]), int(geoms[i, 1])
             mover, obstacle = (g1, g2) if m.geom_conaffinity[g1] else (g2, g1)
-            if allowed_object is not None and self.finger_geoms[mover] and self.object_geoms[allowed_object][obstacle]:
+            if (
+                allowed_object is not None
+                and self.finger_geoms[mover]
+                and self.object_geoms[allowed_object][obstacle]
+            ):
                 continue
             if worst is None or -dist[i] > worst.depth:
-                worst = Collision(self.geom_label[mover], self.geom_label[obstacle], float(-dist[i]))
+                worst = Collision(
+                    self.geom_label[mover], self.geom_label[obstacle], float(-dist[i])
+                )
         return worst

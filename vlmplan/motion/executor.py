@@ -592,7 +592,9 @@ class MotionExecutor:
                 raise Rejected(f"placing {obj} at ({_fmt(x)}, {_fmt(y)}) would push {name}")
 
     # -- sweeping a segment ----------------------------------------------------------------------
-    def _sweep(self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str) -> None:
+    def _sweep(
+        self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str
+    ) -> None:
         """Time the joint path and collision-check it piece by piece, densely enough that no
         point of the movers travels more than SWEEP_STEP between two checks."""
         segment = self.timer.path(path)

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -17,6 +19,8 @@ from vlmplan.tasks.spec import ObjectSpec, TaskSpec
 
 N_INITIAL_CONDITIONS = 50
 _MAX_ATTEMPTS = 2000
+SAMPLER_VERSION = 1  # bump when sampling changes; the shipped file is then regenerated
+CONDITIONS_FILE = Path(__file__).with_name("initial_conditions.json")
 
 
 class TrialIndexError(ValueError):
@@ -155,22 +159,104 @@ def _sample(
 
 
 @functools.cache
-def initial_condition(task: TaskSpec, index: int) -> InitialCondition:
-    """The ``index``-th initial condition of ``task`` (0 to 49), the same on every run."""
+def _verifier(task: TaskSpec):
+    from vlmplan.motion.executor import MotionExecutor
+    from vlmplan.tasks.scene import Scene
+
+    scene = Scene(task)
+    return scene, MotionExecutor(scene)
+
+
+def _every_object_pickable(
+    task: TaskSpec, poses: list[tuple[str, tuple[float, float, float, float]]]
+) -> bool:
+    """The motion planner's word on graspability: each object can be picked from this scene."""
+    scene, executor = _verifier(task)
+    scene.reset(dict(poses))
+    executor.reset()
+    for name, _ in poses:
+        snap = scene.snapshot()
+        outcome = executor.pick(name)
+        scene.restore(snap)
+        executor.reset()
+        if not outcome.success:
+            return False
+    return True
+
+
+def sample_initial_condition(task: TaskSpec, index: int) -> InitialCondition:
+    """Draw condition ``index`` afresh: rejection sampling from the (task, index) seed, then
+    every object must pass a real pick; a failed draw moves on in the same stream."""
+    _check_index(task, index)
+    rng = np.random.Generator(np.random.PCG64(condition_seed(task.id, int(index))))
+    while True:
+        poses = _sample(task, rng)
+        if poses is not None and _every_object_pickable(task, poses):
+            return InitialCondition(task.id, int(index), tuple(poses))
+
+
+def _check_index(task: TaskSpec, index: object) -> None:
     if (
         not isinstance(index, (int, np.integer))
         or isinstance(index, bool)
         or not 0 <= index < N_INITIAL_CONDITIONS
     ):
         raise TrialIndexError(
-            f"trial index {index!r} is out of range: task {task.id!r} has initial conditions 0 to {N_INITIAL_CONDITIONS - 1}"
+            f"trial index {index!r} is out of range: task {task.id!r} has initial conditions 0 to "
+            f"{N_INITIAL_CONDITIONS - 1}"
         )
-    rng = np.random.Generator(np.random.PCG64(condition_seed(task.id, int(index))))
-    while True:  # a failed draw moves on in the same stream: still deterministic
-        poses = _sample(task, rng)
-        if poses is not None:
-            return InitialCondition(task.id, int(index), tuple(poses))
+
+
+@functools.cache
+def _stored() -> dict:
+    if not CONDITIONS_FILE.exists():
+        return {}
+    data = json.loads(CONDITIONS_FILE.read_text(encoding="utf-8"))
+    return data if data.get("sampler_version") == SAMPLER_VERSION else {}
+
+
+@functools.cache
+def initial_condition(task: TaskSpec, index: int) -> InitialCondition:
+    """The ``index``-th initial condition of ``task`` (0 to 49), the same on every run.
+
+    Read from the shipped ``initial_conditions.json``, which ``python -m vlmplan.tasks.sampling
+    --write`` regenerates (a test checks that it does, bit for bit); sampled afresh when the
+    file has no entry for the task."""
+    _check_index(task, index)
+    stored = _stored().get("tasks", {}).get(task.id)
+    if stored is not None:
+        poses = tuple((name, tuple(pose)) for name, pose in stored[int(index)])
+        return InitialCondition(task.id, int(index), poses)
+    return sample_initial_condition(task, int(index))
 
 
 def all_initial_conditions(task: TaskSpec) -> list[InitialCondition]:
     return [initial_condition(task, i) for i in range(N_INITIAL_CONDITIONS)]
+
+
+def write_conditions(path: Path | None = None) -> Path:
+    """Sample every task's conditions afresh and write them (about a minute)."""
+    from vlmplan.tasks import get_task, task_ids
+
+    path = path or CONDITIONS_FILE
+    data = {
+        "sampler_version": SAMPLER_VERSION,
+        "tasks": {
+            t: [
+                [[n, list(p)] for n, p in sample_initial_condition(get_task(t), i).poses]
+                for i in range(N_INITIAL_CONDITIONS)
+            ]
+            for t in task_ids()
+        },
+    }
+    path.write_text(json.dumps(data) + "\n", encoding="utf-8")
+    return path
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="(Re)generate the shipped initial conditions.")
+    parser.add_argument("--write", action="store_true", help=f"write {CONDITIONS_FILE.name}")
+    if parser.parse_args().write:
+        print(write_conditions())

@@ -97,7 +97,7 @@ class ObjectSpec:
         return np.concatenate(pts)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hull_points(spec: ObjectSpec, n: int) -> np.ndarray:
     pts = spec._make_hull_points(n)
     pts.setflags(write=False)

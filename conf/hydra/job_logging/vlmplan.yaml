@@ -21,4 +21,5 @@ loggers:
   httpx: {level: WARNING}
   alembic: {level: WARNING}
   mlflow: {level: WARNING}
+  OpenGL: {level: WARNING}
 disable_existing_loggers: false

@@ -1,0 +1,97 @@
+"""Per-trial and per-scenario metrics, exactly as ``protocol.md`` defines them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from vlmplan.records import TrialMetrics, TrialRecord
+from vlmplan.tasks.rules import LogicalSequence, PlaceEvent, Rule
+
+
+def violation_flags(
+    rules: Sequence[Rule], events: Sequence[PlaceEvent], objects: Sequence[str]
+) -> list[bool]:
+    """One flag per atomic rule for a logical sequence given as place events."""
+    seq = LogicalSequence.from_events(events, objects)
+    return [rule.violated(seq) for rule in rules]
+
+
+def corrections(iterations: Sequence[Sequence[bool]]) -> tuple[int, int, int, int]:
+    """(positive, possible positive, negative, possible negative), counted per atomic rule
+    between consecutive planning iterations (protocol: corrections)."""
+    pos = pos_possible = neg = neg_possible = 0
+    for before, after in zip(iterations[:-1], iterations[1:], strict=False):
+        for was, now in zip(before, after, strict=True):
+            if was:
+                pos_possible += 1
+                pos += not now
+            else:
+                neg_possible += 1
+                neg += now
+    return pos, pos_possible, neg, neg_possible
+
+
+def trial_metrics(
+    iterations: Sequence[Sequence[bool]],
+    goal_achieved: bool,
+    executed_flags: Sequence[bool],
+    final_plan_flags: Sequence[bool],
+) -> TrialMetrics:
+    pos, pos_possible, neg, neg_possible = corrections(iterations)
+    return TrialMetrics(
+        goal_achieved=goal_achieved,
+        task_completed=goal_achieved and not any(executed_flags),
+        final_plan_correct=not any(final_plan_flags),
+        violations=tuple(sum(flags) for flags in iterations),
+        positive_corrections=pos,
+        possible_positive_corrections=pos_possible,
+        negative_corrections=neg,
+        possible_negative_corrections=neg_possible,
+    )
+
+
+@dataclass(frozen=True)
+class ScenarioMetrics:
+    """Rates over the valid trials; None where undefined (no valid trial, nothing possible)."""
+
+    GAR: float | None
+    TCR: float | None
+    CFP: float | None
+    PCR: float | None
+    NCR: float | None
+    n_valid: int
+    n_invalid: int
+    pos: int
+    pos_possible: int
+    neg: int
+    neg_possible: int
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        return dict(self.__dict__)
+
+
+def _rate(num: int, den: int) -> float | None:
+    return num / den if den else None
+
+
+def scenario_metrics(trials: Sequence[TrialRecord]) -> ScenarioMetrics:
+    valid = [t for t in trials if t.valid]
+    n = len(valid)
+    pos = sum(t.metrics.positive_corrections for t in valid)
+    pos_possible = sum(t.metrics.possible_positive_corrections for t in valid)
+    neg = sum(t.metrics.negative_corrections for t in valid)
+    neg_possible = sum(t.metrics.possible_negative_corrections for t in valid)
+    return ScenarioMetrics(
+        GAR=_rate(sum(t.metrics.goal_achieved for t in valid), n),
+        TCR=_rate(sum(t.metrics.task_completed for t in valid), n),
+        CFP=_rate(sum(t.metrics.final_plan_correct for t in valid), n),
+        PCR=_rate(pos, pos_possible),
+        NCR=_rate(neg, neg_possible),
+        n_valid=n,
+        n_invalid=len(trials) - n,
+        pos=pos,
+        pos_possible=pos_possible,
+        neg=neg,
+        neg_possible=neg_possible,
+    )

@@ -1,0 +1,78 @@
+"""What every planner model offers the loop: answer a query with text, or fail as a service."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+if TYPE_CHECKING:
+    from vlmplan.motion.executor import MotionExecutor
+    from vlmplan.parsing import Action
+    from vlmplan.tasks.rules import PlaceEvent
+    from vlmplan.tasks.spec import TaskSpec
+
+
+class ModelServiceError(RuntimeError):
+    """The model's service failed (after retries): the trial is invalid, not the planner's fault."""
+
+
+class ModelConfigError(ValueError):
+    """A model that cannot run as configured (a missing key, a missing package)."""
+
+
+@dataclass(frozen=True)
+class PlanningContext:
+    """Privileged facts for scripted planners (the oracle); language models never see them."""
+
+    task: TaskSpec
+    executor: MotionExecutor
+    executed: tuple[PlaceEvent, ...]
+    previous_plan: tuple[Action, ...]
+    previous_outcomes: tuple[tuple[bool, str], ...]
+    trial: int
+    query_index: int
+    kind: str
+
+
+@dataclass(frozen=True)
+class Query:
+    messages: list[dict[str, Any]]
+    context: PlanningContext
+
+
+@dataclass(frozen=True)
+class Reply:
+    text: str
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cost_usd: float = 0.0
+    cache_hit: bool = False
+    latency_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class PlannerModel(Protocol):
+    id: str
+    takes_images: bool
+
+    def check_ready(self) -> None:
+        """Raise :class:`ModelConfigError` if the model cannot run (before any trial)."""
+
+    def complete(self, query: Query) -> Reply:
+        """Answer one query; raise :class:`ModelServiceError` when the service fails."""
+
+    def describe(self) -> dict[str, str]:
+        """What to record about the model: its string and serving endpoint."""
+
+
+def message_text(messages: Sequence[dict[str, Any]]) -> str:
+    """The text parts of a message list (what a text-only model reads)."""
+    parts = []
+    for message in messages:
+        content = message["content"]
+        if isinstance(content, str):
+            parts.append(content)
+        else:
+            parts.extend(c["text"] for c in content if c.get("type") == "text")
+    return "\n".join(parts)

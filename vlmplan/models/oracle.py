@@ -1,0 +1,131 @@
+"""Scripted planners: the privileged oracle and its seeded, noisy variant (synthetic, not a
+language model). Both answer in the JSON text a language model would, so the parser and the
+whole loop run for real."""
+
+from __future__ import annotations
+
+import hashlib
+import random
+import time
+from typing import Any
+
+from vlmplan.models.base import Query, Reply
+from vlmplan.models.oracle_search import OracleSearch
+from vlmplan.parsing import Action, render_plan
+
+
+class OracleModel:
+    """Reads the task's rules and the scene (never the prompt), searches for an order that
+    satisfies every rule and placements the motion planner accepts, and answers with the plan."""
+
+    takes_images = False
+
+    def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
+        self.id = options.get("id", "oracle")
+        self.options = options
+        self._search: dict[str, OracleSearch] = {}
+        self._plans: dict[bytes, tuple[Action, ...]] = {}
+
+    def check_ready(self) -> None:
+        return None
+
+    def describe(self) -> dict[str, str]:
+        return {"model_string": f"vlmplan/{self.id}", "endpoint": "local (scripted)"}
+
+    def plan(self, query: Query) -> tuple[list[Action], str]:
+        ctx = query.context
+        key = _state_key(ctx.task.id, ctx.executor.scene.state_bytes(), ctx.executed)
+        if key in self._plans:  # a state the oracle has planned from or through already
+            return list(self._plans[key]), "the rest of a plan already found from this state"
+        search = self._search.get(ctx.task.id)
+        if search is None:
+            search = self._search[ctx.task.id] = OracleSearch(ctx.task)
+        found = search.plan(ctx.executor, ctx.executed)
+        self._plans[key] = tuple(found.actions)
+        for state, events, next_index in found.checkpoints:
+            self._plans.setdefault(
+                _state_key(ctx.task.id, state, events), tuple(found.actions[next_index:])
+            )
+        reasoning = "Oracle: an order that satisfies every rule, with placements checked by the motion planner."
+        if found.note:
+            reasoning += " " + found.note
+        return found.actions, reasoning
+
+    def complete(self, query: Query) -> Reply:
+        start = time.perf_counter()
+        actions, reasoning = self.plan(query)
+        return Reply(render_plan(actions, reasoning), latency_s=time.perf_counter() - start)
+
+
+def _state_key(task_id: str, state: bytes, events) -> bytes:
+    return hashlib.sha256(
+        task_id.encode() + state + repr([(e.obj, e.receptacle) for e in events]).encode()
+    ).digest()
+
+
+class NoisyOracleModel(OracleModel):
+    """The oracle with seeded mistakes, documented as synthetic: order swaps, placement jitter,
+    occasional malformed output, and anchoring on its previous plan. The noise stream is seeded
+    by (seed, task, trial, query), so a trial's mistakes do not depend on what ran before."""
+
+    takes_images = True
+
+    def describe(self) -> dict[str, str]:
+        return {
+            "model_string": f"vlmplan/{self.id}(seed={self.options.get('seed', 0)})",
+            "endpoint": "local (scripted)",
+        }
+
+    def complete(self, query: Query) -> Reply:
+        start = time.perf_counter()
+        ctx = query.context
+        o = self.options
+        rng = random.Random(f"{o.get('seed', 0)}/{ctx.task.id}/{ctx.trial}/{ctx.query_index}")
+        if rng.random() < float(o.get("malformed_prob", 0.0)):
+            text = '{"Reasoning": "I will pick the objects one by one", "Full Plan": [pick(red), place(red, 0.1, 0.2)'
+            return Reply(text, latency_s=time.perf_counter() - start, extra={"noise": "malformed"})
+        noise = []
+        if ctx.previous_plan and rng.random() < float(o.get("anchor_prob", 0.0)):
+            actions = list(ctx.previous_plan)[_executed_count(ctx) :]
+            noise.append("anchored on the previous plan")
+        else:
+            actions, _ = self.plan(query)
+            actions = list(actions)
+        if rng.random() < float(o.get("swap_prob", 0.0)):
+            actions = _swap_two_objects(actions, rng)
+            noise.append("swapped two objects")
+        jitter = float(o.get("jitter", 0.0))
+        out = []
+        for a in actions:
+            if a.name == "place" and rng.random() < jitter:
+                p = dict(a.params)
+                p["x"] = round(p["x"] + rng.uniform(-0.08, 0.08), 3)
+                p["y"] = round(p["y"] + rng.uniform(-0.08, 0.08), 3)
+                a = Action(a.name, a.objects, p)
+                noise.append(f"jittered {a.objects[0]}")
+            out.append(a)
+        text = render_plan(
+            out,
+            "Noisy oracle (synthetic): " + ("; ".join(noise) if noise else "no mistakes this time"),
+        )
+        return Reply(text, latency_s=time.perf_counter() - start, extra={"noise": noise})
+
+
+def _executed_count(ctx) -> int:
+    """How many actions of the previous plan succeeded (a failed one is repeated)."""
+    return sum(ok for ok, _ in ctx.previous_outcomes)
+
+
+def _swap_two_objects(actions: list[Action], rng: random.Random) -> list[Action]:
+    """Exchange the positions of two objects' pick-place pairs in the plan."""
+    pairs: list[list[Action]] = []
+    for a in actions:
+        if a.name == "pick" or not pairs:
+            pairs.append([a])
+        else:
+            pairs[-1].append(a)
+    if len(pairs) < 2:
+        return actions
+    i, j = rng.sample(range(len(pairs)), 2)
+    pairs[i], pairs[j] = pairs[j], pairs[i]
+    return [a for pair in pairs for a in pair]

@@ -1,0 +1,1 @@
+"""Prompts and the open/closed-loop planning loop."""

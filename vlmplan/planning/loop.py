@@ -1,0 +1,323 @@
+"""The planning loop of ``protocol.md``: one general closed-loop planner (any horizon, warm
+start on or off, query budget 2k/N) and open loop, run on one initial condition."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+from vlmplan.metrics import trial_metrics, violation_flags
+from vlmplan.models.base import ModelServiceError, PlannerModel, PlanningContext, Query
+from vlmplan.motion.executor import MotionExecutor
+from vlmplan.parsing import Action, PlanParseError, parse_plan
+from vlmplan.planning import prompts
+from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
+from vlmplan.render import SceneRenderer
+from vlmplan.tasks.rules import PlaceEvent
+from vlmplan.tasks.sampling import initial_condition
+from vlmplan.tasks.scene import Scene
+from vlmplan.tasks.spec import TaskSpec
+from vlmplan.tasks.state_text import domain_description, state_text
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """A planner resolved for a task: horizon N in actions and the query budget."""
+
+    id: str
+    closed_loop: bool
+    horizon: int | None
+    warm_start: bool
+    budget: int
+
+    @classmethod
+    def resolve(
+        cls, planner_id: str, kind: str, horizon: str | int, warm_start: bool, k: int
+    ) -> PlannerSpec:
+        if kind == "open_loop":
+            return cls(planner_id, False, None, False, 1)
+        n = (
+            {"full": k, "half": k // 2, "short": 2}.get(horizon, horizon)
+            if isinstance(horizon, str)
+            else int(horizon)
+        )
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(
+                f"planner.horizon={horizon!r}: allowed full, half, short or an integer >= 1"
+            )
+        return cls(planner_id, True, n, bool(warm_start), max(2, (2 * k) // n))
+
+
+@dataclass
+class _Trace:
+    queries: list[QueryRecord] = field(default_factory=list)
+    actions: list[ActionRecord] = field(default_factory=list)
+    events: list[PlaceEvent] = field(default_factory=list)
+    iterations: list[list[bool]] = field(default_factory=list)
+    images: dict[str, bytes] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    generation_failures: int = 0
+    model_s: float = 0.0
+    render_s: float = 0.0
+
+
+class TrialRunner:
+    """Runs trials of one scenario and planner; the scene, executor and renderer are reused."""
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        model: PlannerModel,
+        planner: PlannerSpec,
+        width: int = 640,
+        height: int = 480,
+        max_plan_actions: int = 200,
+    ) -> None:
+        self.task = task
+        self.model = model
+        self.planner = planner
+        self.scene = Scene(task)
+        self.executor = MotionExecutor(self.scene)
+        self.max_plan_actions = max_plan_actions
+        self._size = (width, height)
+        self._renderer: SceneRenderer | None = None
+
+    @property
+    def renderer(self) -> SceneRenderer:
+        if self._renderer is None:
+            self._renderer = SceneRenderer(self.scene.model, *self._size)
+        return self._renderer
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:
+        """One trial on initial condition ``index``: the record and the PNGs that were sent."""
+        start = time.perf_counter()
+        task, scene, planner = self.task, self.scene, self.planner
+        scene.reset(initial_condition(task, index).as_dict())
+        self.executor.reset()
+        trace = _Trace()
+        invalid_reason = ""
+        end_reason = ""
+        plan: list[Action] | None = None
+        outcomes: list[tuple[bool, str]] = []
+        last_plan: list[Action] = []
+        last_outcomes: list[tuple[bool, str]] = []
+        try:
+            plan = self._ask(trace, index, prompts.OPEN_LOOP, [], [])
+            while True:
+                if plan is None:
+                    end_reason = "generation failure"
+                    break
+                outcomes = []
+                last_plan, last_outcomes = plan, outcomes
+                replan = False
+                for since_plan, action in enumerate(plan, start=1):
+                    outcome = self.executor.execute(action.name, action.objects, action.params)
+                    trace.actions.append(
+                        ActionRecord(
+                            len(trace.queries) - 1,
+                            str(action),
+                            outcome.success,
+                            outcome.feedback,
+                            outcome.robot_s,
+                            outcome.motion_s,
+                        )
+                    )
+                    if outcome.system_error:
+                        raise _Invalid(f"motion stack failure: {outcome.feedback}")
+                    outcomes.append((outcome.success, outcome.feedback))
+                    if not outcome.success:
+                        replan = True
+                        break
+                    if action.name == "place":
+                        obj = action.objects[0]
+                        pos = scene.object_pose(obj).pos
+                        trace.events.append(
+                            PlaceEvent(obj, scene.logical_receptacle_of_point((pos[0], pos[1])))
+                        )
+                    if self._goal_achieved():
+                        end_reason = "goal achieved"
+                        break
+                    used = len(trace.queries)
+                    if (
+                        planner.closed_loop
+                        and since_plan == planner.horizon
+                        and used < planner.budget
+                    ):
+                        replan = True
+                        break
+                else:
+                    replan = True  # the plan ran out before the goal
+                if end_reason:
+                    break
+                if not planner.closed_loop:
+                    end_reason = "open loop: " + (
+                        "an action failed" if outcomes and not outcomes[-1][0] else "plan ended"
+                    )
+                    break
+                if len(trace.queries) >= planner.budget:
+                    end_reason = "query budget spent"
+                    break
+                assert replan
+                kind = prompts.CLOSED_LOOP if planner.warm_start else prompts.CLOSED_LOOP_NWS
+                plan = self._ask(trace, index, kind, plan, outcomes)
+        except ModelServiceError as err:
+            invalid_reason = f"model service failed: {err}"
+            end_reason = "invalid"
+        except _Invalid as err:
+            invalid_reason = str(err)
+            end_reason = "invalid"
+
+        goal = self._goal_achieved()
+        names = task.object_names
+        executed_flags = violation_flags(task.rules, trace.events, names)
+        # The final logical plan: what was executed, then the unexecuted rest of the last plan
+        # that parsed (a failed action was not executed, so it belongs to the rest).
+        failed = bool(last_outcomes) and not last_outcomes[-1][0]
+        rest = last_plan[len(last_outcomes) - 1 if failed else len(last_outcomes) :]
+        final_events = [*trace.events, *self._planned_events(rest)]
+        final_flags = violation_flags(task.rules, final_events, names)
+        record = TrialRecord(
+            env=task.id,
+            model=self.model.id,
+            planner=planner.id,
+            trial=index,
+            horizon=planner.horizon,
+            warm_start=planner.warm_start if planner.closed_loop else None,
+            budget=planner.budget,
+            valid=not invalid_reason,
+            invalid_reason=invalid_reason,
+            end_reason=end_reason,
+            queries=tuple(trace.queries),
+            actions=tuple(trace.actions),
+            metrics=trial_metrics(trace.iterations, goal, executed_flags, final_flags),
+            final_logical_plan=tuple(f"{e.obj} -> {e.receptacle}" for e in final_events),
+            executed_sequence=tuple((e.obj, e.receptacle) for e in trace.events),
+            generation_failures=trace.generation_failures,
+            wall_s=time.perf_counter() - start,
+            model_s=trace.model_s,
+            motion_s=sum(a.motion_s for a in trace.actions),
+            render_s=trace.render_s,
+            robot_s=sum(a.robot_s for a in trace.actions),
+            notes=tuple(trace.notes),
+        )
+        return record, trace.images
+
+    def _goal_achieved(self) -> bool:
+        scene = self.scene
+        return scene.held is None and all(
+            scene.receptacle_of(o) is not None for o in self.task.object_names
+        )
+
+    def _planned_events(self, actions: list[Action]) -> list[PlaceEvent]:
+        """How a plan's places read logically: into the receptacle that contains the target."""
+        events = []
+        for a in actions:
+            if a.name == "place" and len(a.objects) == 1 and "x" in a.params and "y" in a.params:
+                events.append(
+                    PlaceEvent(
+                        a.objects[0],
+                        self.scene.logical_receptacle_of_point((a.params["x"], a.params["y"])),
+                    )
+                )
+        return events
+
+    def _ask(
+        self, trace: _Trace, trial: int, kind: str, previous: list[Action], outcomes
+    ) -> list[Action] | None:
+        """One query: fill the prompt on the current state, send it, parse the plan."""
+        scene = self.scene
+        index = len(trace.queries)
+        state = state_text(scene)
+        desc = domain_description(scene)
+        if kind == prompts.OPEN_LOOP:
+            prompt = prompts.fill(kind, desc)
+        elif kind == prompts.CLOSED_LOOP:
+            prev = prompts.format_prev_plan(prompts.plan_steps(previous, outcomes))
+            prompt = prompts.fill(kind, desc, self.planner.horizon, prev)
+        else:
+            prompt = prompts.fill(kind, desc)
+        views = None
+        render_s = 0.0
+        if self.model.takes_images:
+            t0 = time.perf_counter()
+            views = self.renderer.views(scene.data)
+            render_s = time.perf_counter() - t0
+            trace.render_s += render_s
+        context = PlanningContext(
+            self.task,
+            self.executor,
+            tuple(trace.events),
+            tuple(previous),
+            tuple(outcomes),
+            trial,
+            index,
+            kind,
+        )
+        reply = self.model.complete(Query(prompts.messages(prompt, views), context))
+        trace.model_s += reply.latency_s
+        image_names: tuple[str, ...] = ()
+        if views is not None:
+            image_names = (f"q{index:02d}_front.png", f"q{index:02d}_top.png")
+            trace.images[image_names[0]], trace.images[image_names[1]] = views.front, views.top
+        plan: list[Action] | None
+        note = None
+        try:
+            plan = parse_plan(reply.text)
+            if len(plan) > self.max_plan_actions:
+                note = (
+                    f"plan of {len(plan)} actions cut to max_plan_actions={self.max_plan_actions}"
+                )
+                trace.notes.append(f"query {index}: {note}")
+                plan = plan[: self.max_plan_actions]
+            error = None
+        except PlanParseError as err:
+            plan, error = None, str(err)
+            trace.generation_failures += 1
+        flags: list[bool] | None = None
+        if plan is not None:
+            flags = violation_flags(
+                self.task.rules,
+                [*trace.events, *self._planned_events(plan)],
+                self.task.object_names,
+            )
+            trace.iterations.append(flags)
+        trace.queries.append(
+            QueryRecord(
+                index=index,
+                kind={prompts.OPEN_LOOP: "open_loop", prompts.CLOSED_LOOP: "closed_loop"}.get(
+                    kind, "closed_loop_nws"
+                ),
+                prompt=prompt,
+                state=state,
+                images=image_names,
+                images_dropped=views is None,
+                response=reply.text,
+                plan=tuple(str(a) for a in plan) if plan is not None else None,
+                parse_error=error,
+                plan_note=note,
+                violations=sum(flags) if flags is not None else None,
+                violated_rules=tuple(
+                    str(r) for r, f in zip(self.task.rules, flags or [], strict=False) if f
+                ),
+                prompt_tokens=reply.prompt_tokens,
+                completion_tokens=reply.completion_tokens,
+                cost_usd=reply.cost_usd,
+                cache_hit=reply.cache_hit,
+                latency_s=reply.latency_s,
+                render_s=render_s,
+            )
+        )
+        return plan
+
+
+class _Invalid(Exception):
+    pass

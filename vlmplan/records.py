@@ -1,0 +1,154 @@
+"""The trial record: every prompt, response, parsed plan, action and its feedback, the state
+before each query, usage and timings. Frozen: a record is a fact. Serialised to ``trial.json``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class QueryRecord:
+    index: int
+    kind: str  # "open_loop", "closed_loop" or "closed_loop_nws"
+    prompt: str
+    state: str  # the state text before the query
+    images: tuple[str, ...]  # artifact names of the PNGs sent ("" where dropped)
+    images_dropped: bool
+    response: str | None
+    plan: tuple[str, ...] | None  # the parsed actions, canonical form; None on a failure
+    parse_error: str | None
+    plan_note: str | None  # e.g. the plan was cut at max_plan_actions
+    violations: int | None
+    violated_rules: tuple[str, ...]
+    prompt_tokens: int
+    completion_tokens: int
+    cost_usd: float
+    cache_hit: bool
+    latency_s: float
+    render_s: float
+
+
+@dataclass(frozen=True)
+class ActionRecord:
+    query: int  # which plan it came from
+    action: str
+    success: bool
+    feedback: str
+    robot_s: float
+    motion_s: float
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    goal_achieved: bool
+    task_completed: bool
+    final_plan_correct: bool
+    violations: tuple[int, ...]  # per planning iteration
+    positive_corrections: int
+    possible_positive_corrections: int
+    negative_corrections: int
+    possible_negative_corrections: int
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    env: str
+    model: str
+    planner: str
+    trial: int
+    horizon: int | None
+    warm_start: bool | None
+    budget: int
+    valid: bool
+    invalid_reason: str
+    end_reason: str
+    queries: tuple[QueryRecord, ...]
+    actions: tuple[ActionRecord, ...]
+    metrics: TrialMetrics
+    final_logical_plan: tuple[str, ...]
+    executed_sequence: tuple[tuple[str, str | None], ...]
+    generation_failures: int
+    wall_s: float
+    model_s: float
+    motion_s: float
+    render_s: float
+    robot_s: float
+    notes: tuple[str, ...] = field(default=())
+
+    @property
+    def prompt_tokens(self) -> int:
+        return sum(q.prompt_tokens for q in self.queries)
+
+    @property
+    def completion_tokens(self) -> int:
+        return sum(q.completion_tokens for q in self.queries)
+
+    @property
+    def cost_usd(self) -> float:
+        return sum(q.cost_usd for q in self.queries)
+
+    @property
+    def cache_hits(self) -> int:
+        return sum(q.cache_hit for q in self.queries)
+
+    @property
+    def actions_failed(self) -> int:
+        return sum(not a.success for a in self.actions)
+
+    @property
+    def actions_executed(self) -> int:
+        return sum(a.success for a in self.actions)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=False)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrialRecord:
+        data = dict(data)
+        data["queries"] = tuple(
+            QueryRecord(**_tuples(q, ("images", "plan", "violated_rules"))) for q in data["queries"]
+        )
+        data["actions"] = tuple(ActionRecord(**a) for a in data["actions"])
+        m = dict(data["metrics"])
+        m["violations"] = tuple(m["violations"])
+        data["metrics"] = TrialMetrics(**m)
+        data["final_logical_plan"] = tuple(data["final_logical_plan"])
+        data["executed_sequence"] = tuple(tuple(p) for p in data["executed_sequence"])
+        data["notes"] = tuple(data.get("notes", ()))
+        return cls(**data)
+
+    def write(self, path: Path) -> None:
+        write_atomic(path, self.to_json())
+
+
+def _tuples(d: dict, keys: tuple[str, ...]) -> dict:
+    d = dict(d)
+    for k in keys:
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
+    return d
+
+
+def write_atomic(path: Path, text: str | bytes) -> None:
+    """Write through a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(text.encode("utf-8") if isinstance(text, str) else text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
