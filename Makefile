@@ -27,8 +27,9 @@ sysdeps:
 		echo "CPU rendering needs OSMesa: run 'sudo apt-get install libosmesa6' (or set MUJOCO_GL=egl on a GPU machine)"; \
 	fi
 
+# A small sweep: every task, three planners, the synthetic noisy oracle, two trials each.
 demo: install
-	$(PY) -m vlmplan -m 'env=glob(*)' trials=2
+	$(PY) -m vlmplan -m 'env=glob(*)' planner=ol,cl_full,cl_short model=noisy_oracle trials=2
 
 test: install
 	$(PY) -m pytest $(PYTEST_ARGS)

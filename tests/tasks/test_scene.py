@@ -248,3 +248,14 @@ def test_render_size_is_configurable():
     renderer = SceneRenderer(scene.model, width=200, height=100)
     assert renderer.render(scene.data, "top").shape == (100, 200, 3)
     renderer.close()
+
+
+@pytest.mark.slow
+def test_shipped_conditions_regenerate_bit_for_bit():
+    """The shipped file is what the seeded sampler (with its real-pick check) draws."""
+    from vlmplan.tasks.sampling import sample_initial_condition
+
+    for task_id in TASKS:
+        task = get_task(task_id)
+        for index in (0, 17, 49):
+            assert sample_initial_condition(task, index) == initial_condition(task, index)

@@ -71,7 +71,9 @@ class LiteLLMModel:
 
     def complete(self, query: Query) -> Reply:
         request = self._request(query)
-        key = request_key(str(self.name), self.api_base, request) if self.cache else None
+        key = (
+            request_key(str(self.name), self.api_base, request) if self.cache is not None else None
+        )
         if self.cache is not None and key is not None:
             hit = self.cache.get(key)
             if hit is not None:

@@ -32,6 +32,7 @@ GRID_STEP = 0.012  # m between candidate placements
 WALL_MARGIN = 0.004  # m kept between a footprint and a receptacle's inner boundary
 MAX_PLACE_TRIES = 30  # simulated attempts per object before the oracle gives up on it
 THETAS = (0.0, math.pi / 2, math.pi / 4, -math.pi / 4)
+PACKINGS = ("far", "rim", "rows")
 STAGING_CENTRE = (0.5 * (layout.STAGING_X[0] + layout.STAGING_X[1]), 0.0)
 
 
@@ -66,9 +67,12 @@ def _dead(rule: Rule, seq: LogicalSequence) -> bool:
 def find_order(
     task: TaskSpec, prefix: Sequence[PlaceEvent], remaining: Sequence[str], first: str | None = None
 ) -> list[str] | None:
-    """An order of ``remaining`` that, after ``prefix``, satisfies every rule (depth first, in
-    the task's object order, so the answer is deterministic). ``first`` must come first."""
+    """An order of ``remaining`` that, after ``prefix``, satisfies every rule (depth first,
+    largest objects first where the rules leave a choice, since they are the hardest to fit;
+    deterministic). ``first`` must come first."""
     targets = target_receptacles(task)
+    size = {o.name: o.size[0] * o.size[1] for o in task.objects}
+    remaining = sorted(remaining, key=lambda o: (-size[o], task.object_names.index(o)))
     names = task.object_names
     rules = task.rules
 
@@ -111,6 +115,7 @@ class OracleSearch:
         self.task = task
         self.scratch = Scene(task)
         self.executor = MotionExecutor(self.scratch)
+        self._strategy = PACKINGS[0]
 
     def _copy_from(self, live: MotionExecutor) -> None:
         self.scratch.data.qpos[:] = live.scene.data.qpos
@@ -122,7 +127,22 @@ class OracleSearch:
         mujoco.mj_forward(self.scratch.model, self.scratch.data)
 
     def plan(self, live: MotionExecutor, executed: Sequence[PlaceEvent]) -> OraclePlan:
-        """A full plan from the live state, given the placements executed so far."""
+        """A full plan from the live state, given the placements executed so far. Packing
+        strategies are tried in turn until one places every object."""
+        best: OraclePlan | None = None
+        for strategy in PACKINGS:
+            found = self._plan(live, executed, strategy)
+            if found.complete:
+                return found
+            if best is None or len(found.actions) > len(best.actions):
+                best = found
+        assert best is not None
+        return best
+
+    def _plan(
+        self, live: MotionExecutor, executed: Sequence[PlaceEvent], strategy: str
+    ) -> OraclePlan:
+        self._strategy = strategy
         self._copy_from(live)
         task, scene = self.task, self.scratch
         targets = target_receptacles(task)
@@ -176,6 +196,9 @@ class OracleSearch:
                     break
         return None
 
+    def _score(self, x: float, y: float, cx: float, cy: float) -> float:
+        return _packing_score(self._strategy, x, y, cx, cy)
+
     def _candidates(self, obj: str, rec: Receptacle) -> list[tuple[float, float, float]]:
         """Placements whose footprint fits inside the receptacle and does not surely overlap an
         object already there, packed from the rim inwards (so later objects still find room).
@@ -206,8 +229,24 @@ class OracleSearch:
             for centre, radius in others:
                 ok &= np.hypot(*(grid - centre).T) >= inscribed + radius
             for x, y in grid[ok]:
-                # Far from the staging area first: what stands there later must stay graspable.
-                far = math.hypot(x - STAGING_CENTRE[0], y - STAGING_CENTRE[1])
-                out.append((-round(far, 6), math.atan2(y - cy, x - cx), float(x), float(y), theta))
+                out.append(
+                    (
+                        self._score(x, y, cx, cy),
+                        math.atan2(y - cy, x - cx),
+                        float(x),
+                        float(y),
+                        theta,
+                    )
+                )
         out.sort()
         return [(x, y, t) for _, _, x, y, t in out]
+
+
+def _packing_score(strategy: str, x: float, y: float, cx: float, cy: float) -> float:
+    """Lower is tried first. "far": away from the staging area first (what stands there later
+    must stay graspable); "rim": the receptacle's edge first; "rows": row by row from a corner."""
+    if strategy == "far":
+        return -round(math.hypot(x - STAGING_CENTRE[0], y - STAGING_CENTRE[1]), 6)
+    if strategy == "rim":
+        return -round(math.hypot(x - cx, y - cy), 6)
+    return round(math.floor((y - cy + 1.0) / 0.06) * 10.0 + (x - cx), 6)

@@ -12,7 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlmplan.tasks.scene import ROBOT_BASE_BODY, TCP_SITE, TaskSpec, compiled_model, scene_xml
+from vlmplan.tasks.scene import (
+    HOME_QPOS,
+    ROBOT_BASE_BODY,
+    TCP_SITE,
+    TaskSpec,
+    compiled_model,
+    scene_xml,
+)
 
 POS_TOL = 5e-4  # m (the tests ask IK and MuJoCo to agree within 1 mm)
 ROT_TOL = 4e-3  # rad (and 0.01 rad)
@@ -170,9 +177,14 @@ class PandaKinematics:
         if first.ok.any() and not restart_all or missing.size == 0 or restarts == 0:
             return first
         rng = np.random.Generator(np.random.PCG64(rng_seed))
-        seeds = rng.uniform(self.lower, self.upper, size=(missing.size * restarts, 7))
-        # Keep the wrist roughly pointing down: blend random seeds towards the given one.
-        seeds = 0.5 * seeds + 0.5 * seed
+        # Keep the wrist roughly pointing down: blend random seeds towards the given one; one
+        # more restart per target starts from the home pose, gripper down.
+        random_seeds = (
+            0.5 * rng.uniform(self.lower, self.upper, size=(missing.size, restarts, 7)) + 0.5 * seed
+        )
+        home = np.broadcast_to(HOME_QPOS, (missing.size, 1, 7))
+        seeds = np.concatenate([random_seeds, home], axis=1).reshape(-1, 7)
+        restarts += 1
         second = self.solve(np.repeat(targets_world[missing], restarts, axis=0), seeds)
         q, ok = first.q.copy(), first.ok.copy()
         pos_err, rot_err = first.pos_err.copy(), first.rot_err.copy()

@@ -1,0 +1,161 @@
+"""The litellm path against a local OpenAI-compatible server that the test starts."""
+
+from __future__ import annotations
+
+import base64
+import time
+
+import pytest
+
+from tests.conftest import compose_config
+from tests.fakeserver import FakeServer, completion
+from vlmplan.models import build_model
+from vlmplan.models.base import ModelConfigError, ModelServiceError, Query
+from vlmplan.models.llm import LiteLLMModel
+from vlmplan.models.oracle import OracleModel
+from vlmplan.planning.loop import PlannerSpec, TrialRunner
+from vlmplan.planning.prompts import messages
+from vlmplan.render import Views
+from vlmplan.tasks import get_task
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("preset", "key", "path"),
+    [
+        ("gpt-4.1-mini", "OPENAI_API_KEY", "/v1/chat/completions"),
+        ("llama-4-maverick", "DEEPINFRA_API_KEY", "/v1/chat/completions"),
+        ("gemini-2.5-flash", "GEMINI_API_KEY", "/v1/models/gemini-2.5-flash:generateContent"),
+    ],
+)
+def test_provider_presets_send_both_images_at_temperature_zero(preset, key, path, monkeypatch):
+    monkeypatch.setenv(key, "sk-test-not-real")
+    cfg = compose_config([f"model={preset}", "model.num_retries=0"])
+    with FakeServer(lambda body, n: (503, {"error": {"message": "intercepted"}})) as server:
+        cfg.model.api_base = server.url + "/v1"
+        model = build_model(cfg.model, cache_dir=None)
+        model.check_ready()
+        with pytest.raises(ModelServiceError):
+            model.complete(
+                Query(messages("plan please", Views(PNG + b"front", PNG + b"top")), None)
+            )
+        request = server.requests[0]
+    assert request["path"] == path
+    body = request["body"]
+    if preset.startswith("gemini"):
+        parts = body["contents"][0]["parts"]
+        images = [p["inline_data"] for p in parts if "inline_data" in p]
+        assert [i["mime_type"] for i in images] == ["image/png", "image/png"]
+        assert [base64.b64decode(i["data"]) for i in images] == [PNG + b"front", PNG + b"top"]
+        assert body["generationConfig"]["temperature"] == 0
+    else:
+        content = body["messages"][0]["content"]
+        urls = [c["image_url"]["url"] for c in content if c["type"] == "image_url"]
+        assert [base64.b64decode(u.split(",", 1)[1]) for u in urls] == [
+            PNG + b"front",
+            PNG + b"top",
+        ]
+        assert all(u.startswith("data:image/png;base64,") for u in urls)
+        assert body["temperature"] == 0
+
+
+def test_missing_key_is_an_error_naming_the_variable(monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    cfg = compose_config(["model=gpt-4.1-mini"])
+    model = build_model(cfg.model, cache_dir=None)
+    with pytest.raises(ModelConfigError, match="OPENAI_API_KEY"):
+        model.check_ready()
+
+
+@pytest.fixture(scope="module")
+def canned_plan():
+    """A feasible plan for cube_easy's condition 0, as a model would answer (from the oracle)."""
+    task = get_task("cube_easy")
+    oracle = OracleModel({"id": "oracle"})
+    runner = TrialRunner(
+        task, oracle, PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
+    )
+    record, _ = runner.run(0)
+    assert record.metrics.task_completed
+    return record.queries[0].response
+
+
+def _model(url, cache_dir, **extra):
+    return LiteLLMModel(
+        {
+            "id": "local",
+            "name": "openai/test-model",
+            "api_base": url + "/v1",
+            "num_retries": 2,
+            "timeout": 10,
+            "backoff_base_s": 0.01,
+            **extra,
+        },
+        cache_dir=str(cache_dir),
+    )
+
+
+def test_canned_response_flows_through_parsing_execution_and_metrics(canned_plan, tmp_path):
+    task = get_task("cube_easy")
+    with FakeServer(lambda body, n: (200, completion(canned_plan, 1234, 321))) as server:
+        model = _model(server.url, tmp_path / "cache")
+        ol = PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
+        runner = TrialRunner(task, model, ol, width=160, height=120)
+        record, images = runner.run(0)
+        assert len(server.requests) == 1
+        body = server.requests[0]["body"]
+        assert body["temperature"] == 0
+        urls = [
+            c["image_url"]["url"]
+            for c in body["messages"][0]["content"]
+            if c["type"] == "image_url"
+        ]
+        assert len(urls) == 2 and all(
+            base64.b64decode(u.split(",", 1)[1]).startswith(PNG) for u in urls
+        )
+        assert record.valid and record.metrics.task_completed and record.actions_executed == 14
+        assert (record.prompt_tokens, record.completion_tokens, record.cache_hits) == (1234, 321, 0)
+        assert set(images) == {"q00_front.png", "q00_top.png"}
+
+        # The same request again: answered from the cache, nothing sent.
+        again, _ = TrialRunner(task, model, ol, width=160, height=120).run(0)
+        assert len(server.requests) == 1 and again.cache_hits == 1
+        assert again.queries[0].response == record.queries[0].response
+
+        # A closed-loop planner's first plan is open loop's very response (a cache hit).
+        cl = PlannerSpec.resolve("cl_full", "closed_loop", "full", True, task.k)
+        cl_record, _ = TrialRunner(task, model, cl, width=160, height=120).run(0)
+        assert (
+            cl_record.queries[0].cache_hit and cl_record.queries[0].plan == record.queries[0].plan
+        )
+        runner.close()
+
+
+def test_retries_absorb_rate_limits(tmp_path):
+    def respond(body, n):
+        return (
+            (429, {"error": {"message": "slow down"}})
+            if n < 2
+            else (200, completion('{"Full Plan": []}'))
+        )
+
+    with FakeServer(respond) as server:
+        reply = _model(server.url, tmp_path).complete(Query(messages("x", None), None))
+    assert len(server.requests) == 3 and reply.text == '{"Full Plan": []}'
+
+
+def test_retries_run_out_into_a_service_error(tmp_path):
+    with FakeServer(lambda body, n: (500, {"error": {"message": "boom"}})) as server:
+        with pytest.raises(ModelServiceError, match="gave up after 3 attempts"):
+            _model(server.url, tmp_path).complete(Query(messages("x", None), None))
+    assert len(server.requests) == 3
+
+
+def test_a_request_never_waits_past_the_timeout(tmp_path):
+    with FakeServer(lambda body, n: (200, completion("late"), 5.0)) as server:
+        model = _model(server.url, tmp_path, timeout=0.5, num_retries=1)
+        start = time.perf_counter()
+        with pytest.raises(ModelServiceError):
+            model.complete(Query(messages("x", None), None))
+        assert time.perf_counter() - start < 4.0

@@ -1,0 +1,154 @@
+"""Metrics on hand-made traces, one per definition."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from vlmplan.metrics import corrections, scenario_metrics, trial_metrics, violation_flags
+from vlmplan.records import TrialMetrics, TrialRecord
+from vlmplan.tasks.rules import Before, In, NotAdjacent, PlaceEvent
+
+RULES = (Before("a", "b"), NotAdjacent("a", "c"), In("c", "plate"))
+OBJS = ("a", "b", "c")
+
+
+def ev(*pairs):
+    return [PlaceEvent(o, r) for o, r in pairs]
+
+
+def test_violation_flags_per_rule():
+    assert violation_flags(RULES, ev(("b", "basket"), ("a", "basket")), OBJS) == [True, False, True]
+    assert violation_flags(RULES, ev(("a", "basket"), ("b", "basket"), ("c", "plate")), OBJS) == [
+        False,
+        False,
+        False,
+    ]
+
+
+def test_corrections_count_per_atomic_rule():
+    iterations = [[True, True, False], [False, True, True], [False, False, True]]
+    # 1 -> 2: rule0 fixed (+1 of 2 possible), rule2 broken (-1 of 1 possible)
+    # 2 -> 3: rule1 fixed (+1 of 2 possible), nothing broken (0 of 1 possible)
+    assert corrections(iterations) == (2, 4, 1, 2)
+    assert corrections([[True, False]]) == (0, 0, 0, 0)  # one iteration: nothing possible (OL)
+
+
+def test_goal_task_and_final_plan():
+    m = trial_metrics(
+        [[False, False, False]],
+        goal_achieved=True,
+        executed_flags=[False] * 3,
+        final_plan_flags=[False] * 3,
+    )
+    assert (m.goal_achieved, m.task_completed, m.final_plan_correct) == (True, True, True)
+    m = trial_metrics(
+        [[True, False, False]],
+        goal_achieved=True,
+        executed_flags=[True, False, False],
+        final_plan_flags=[True, False, False],
+    )
+    assert (m.goal_achieved, m.task_completed, m.final_plan_correct) == (
+        True,
+        False,
+        False,
+    )  # TCR <= GAR
+    m = trial_metrics(
+        [[False] * 3], goal_achieved=False, executed_flags=[False] * 3, final_plan_flags=[False] * 3
+    )
+    assert (m.task_completed, m.final_plan_correct) == (
+        False,
+        True,
+    )  # a correct plan that failed geometrically
+    assert m.violations == (0,)
+
+
+def _record(valid=True, **metrics):
+    base = dict(
+        goal_achieved=False,
+        task_completed=False,
+        final_plan_correct=False,
+        violations=(0,),
+        positive_corrections=0,
+        possible_positive_corrections=0,
+        negative_corrections=0,
+        possible_negative_corrections=0,
+    )
+    base.update(metrics)
+    return TrialRecord(
+        env="t",
+        model="m",
+        planner="p",
+        trial=0,
+        horizon=2,
+        warm_start=True,
+        budget=14,
+        valid=valid,
+        invalid_reason="" if valid else "model service failed",
+        end_reason="",
+        queries=(),
+        actions=(),
+        metrics=TrialMetrics(**base),
+        final_logical_plan=(),
+        executed_sequence=(),
+        generation_failures=0,
+        wall_s=0,
+        model_s=0,
+        motion_s=0,
+        render_s=0,
+        robot_s=0,
+    )
+
+
+def test_scenario_rates_over_valid_trials():
+    trials = [
+        _record(
+            goal_achieved=True,
+            task_completed=True,
+            final_plan_correct=True,
+            positive_corrections=1,
+            possible_positive_corrections=2,
+            negative_corrections=0,
+            possible_negative_corrections=7,
+        ),
+        _record(
+            goal_achieved=True,
+            final_plan_correct=True,
+            positive_corrections=0,
+            possible_positive_corrections=1,
+            negative_corrections=1,
+            possible_negative_corrections=8,
+        ),
+        _record(),
+        _record(
+            valid=False, goal_achieved=True, task_completed=True, final_plan_correct=True
+        ),  # left out
+    ]
+    m = scenario_metrics(trials)
+    assert (m.n_valid, m.n_invalid) == (3, 1)
+    assert (
+        pytest.approx(2 / 3) == m.GAR
+        and pytest.approx(1 / 3) == m.TCR
+        and pytest.approx(2 / 3) == m.CFP
+    )
+    assert pytest.approx(1 / 3) == m.PCR and pytest.approx(1 / 15) == m.NCR
+    assert (m.pos, m.pos_possible, m.neg, m.neg_possible) == (1, 3, 1, 15)
+
+
+def test_undefined_rates():
+    m = scenario_metrics([_record(possible_negative_corrections=0)])
+    assert m.PCR is None and m.NCR is None  # OL: nothing was possible
+    m = scenario_metrics([_record(valid=False)])
+    assert m.GAR is None and m.n_valid == 0 and m.n_invalid == 1
+
+
+def test_record_round_trips_through_json(tmp_path):
+    r = _record(goal_achieved=True)
+    r.write(tmp_path / "trial.json")
+    import json
+
+    back = TrialRecord.from_dict(json.loads((tmp_path / "trial.json").read_text()))
+    assert back == r
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.valid = False  # type: ignore[misc]
