@@ -146,9 +146,11 @@ def test_retries_absorb_rate_limits(tmp_path):
 
 
 def test_retries_run_out_into_a_service_error(tmp_path):
-    with FakeServer(lambda body, n: (500, {"error": {"message": "boom"}})) as server:
-        with pytest.raises(ModelServiceError, match="gave up after 3 attempts"):
-            _model(server.url, tmp_path).complete(Query(messages("x", None), None))
+    with (
+        FakeServer(lambda body, n: (500, {"error": {"message": "boom"}})) as server,
+        pytest.raises(ModelServiceError, match="gave up after 3 attempts"),
+    ):
+        _model(server.url, tmp_path).complete(Query(messages("x", None), None))
     assert len(server.requests) == 3
 
 

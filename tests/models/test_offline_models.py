@@ -63,11 +63,14 @@ def _noisy_trials(seed):
 
 def test_noisy_oracle_is_deterministic_for_a_seed_and_makes_mistakes():
     a, b = _noisy_trials(3), _noisy_trials(3)
-    strip = lambda r: (
-        r.queries and [q.response for q in r.queries],
-        [x.feedback for x in r.actions],
-        r.metrics,
-    )  # noqa: E731
+
+    def strip(r):
+        return (
+            r.queries and [q.response for q in r.queries],
+            [x.feedback for x in r.actions],
+            r.metrics,
+        )  # noqa: E731
+
     assert [strip(r) for r in a] == [strip(r) for r in b]
     responses = [q.response for r in a for q in r.queries]
     assert any("swapped" in t or "jittered" in t or "anchored" in t for t in responses)

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -55,7 +57,7 @@ def test_rejects_non_plans(text):
 
 def test_never_runs_model_text(tmp_path):
     marker = tmp_path / "pwned"
-    text = '{"Full Plan": ["pick([open(%r, \'w\')], {})"]}' % str(marker)
+    text = f'{{"Full Plan": ["pick([open({str(marker)!r}, \'w\')], {{}})"]}}'
     with pytest.raises(PlanParseError):
         parse_plan(text)
     assert not marker.exists()
@@ -101,7 +103,5 @@ def test_any_string_gives_actions_or_plan_parse_error(text):
 )
 @settings(max_examples=300, deadline=None)
 def test_bracket_soup(parts):
-    try:
+    with contextlib.suppress(PlanParseError):
         parse_plan("".join(parts))
-    except PlanParseError:
-        pass
