@@ -27,9 +27,13 @@ sysdeps:
 		echo "CPU rendering needs OSMesa: run 'sudo apt-get install libosmesa6' (or set MUJOCO_GL=egl on a GPU machine)"; \
 	fi
 
-# A small sweep: every task, three planners, the synthetic noisy oracle, two trials each.
+# A small sweep: every task, three planners, the synthetic noisy oracle, two trials each,
+# recorded in ./mlflow.db.
 demo: install
 	$(PY) -m vlmplan -m 'env=glob(*)' planner=ol,cl_full,cl_short model=noisy_oracle trials=2
+	@echo
+	@echo "Compare the runs in the MLflow UI:  $(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlflow.db"
+	@echo "then open http://127.0.0.1:5000 (experiment 'vlmplan')."
 
 test: install
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -18,6 +18,7 @@ max_plan_actions: 200 # a longer plan is cut, with a note in the trial record
 tracking:
   uri: null           # null: sqlite:///mlflow.db here; MLFLOW_TRACKING_URI overrides
   experiment: vlmplan
+  enabled: true       # false: trial.json files only, no MLflow
 cache:
   dir: .vlmplan_cache
   enabled: true

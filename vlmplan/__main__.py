@@ -37,10 +37,13 @@ def main(cfg: DictConfig) -> None:
     result = run_scenario(cfg, out_dir, model)
     name = f"{cfg.env.id}/{cfg.model.id}/{cfg.planner.id}"
     print(f"{name}: {format_metrics(result.metrics)}")
-    print(
-        f"records: {out_dir / 'trials'} (trial.json and the PNGs sent, per trial); scenario: {out_dir / 'scenario.json'}"
-    )
-
+    if result.records:
+        print(f"records: {out_dir / 'trials'} (trial.json and the PNGs sent, per trial)")
+    else:
+        print("records: every trial was already recorded (rerun=true runs them again)")
+    if result.tracking_uri:
+        run = f", scenario run {result.scenario_run_id}" if result.scenario_run_id else ""
+        print(f"mlflow: {result.tracking_uri}, experiment {cfg.tracking.experiment!r}{run}")
 
 if __name__ == "__main__":
     main()

@@ -58,6 +58,7 @@ class PlannerConfig:
 class TrackingConfig:
     uri: str | None = None  # default: sqlite:///mlflow.db in the working directory
     experiment: str = "vlmplan"
+    enabled: bool = True  # false: trial.json files only, no MLflow
 
 
 @dataclass

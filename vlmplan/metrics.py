@@ -71,11 +71,20 @@ class ScenarioMetrics:
         return dict(self.__dict__)
 
 
+@dataclass(frozen=True)
+class TrialOutcome:
+    """What the scenario rates need of a trial (a trial record, or a run read back from MLflow)."""
+
+    trial: int
+    valid: bool
+    metrics: TrialMetrics
+
+
 def _rate(num: int, den: int) -> float | None:
     return num / den if den else None
 
 
-def scenario_metrics(trials: Sequence[TrialRecord]) -> ScenarioMetrics:
+def scenario_metrics(trials: Sequence[TrialRecord | TrialOutcome]) -> ScenarioMetrics:
     valid = [t for t in trials if t.valid]
     n = len(valid)
     pos = sum(t.metrics.positive_corrections for t in valid)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -23,9 +24,11 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ScenarioResult:
-    records: tuple[TrialRecord, ...]
-    metrics: ScenarioMetrics
+    records: tuple[TrialRecord, ...]  # the trials this job ran (not those resumed past)
+    metrics: ScenarioMetrics  # over every finished trial of the scenario
     out_dir: Path
+    tracking_uri: str | None = None
+    scenario_run_id: str | None = None
 
 
 def planner_spec(cfg: DictConfig, k: int) -> PlannerSpec:
@@ -40,21 +43,40 @@ def prepare_model(cfg: DictConfig) -> PlannerModel:
     return model
 
 
-def run_scenario(
-    cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None
-) -> ScenarioResult:
+def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None) -> ScenarioResult:
+    """Run the job's trials (those not yet recorded, unless ``rerun``), record each, and
+    return the scenario's metrics over all of its finished trials."""
     task = get_task(cfg.env.id)
     model = model or prepare_model(cfg)
     spec = planner_spec(cfg, task.k)
+    tracker = None
+    todo = list(range(cfg.trials))
+    name = f"{task.id}/{model.id}/{spec.id}"
+    if cfg.tracking.enabled:
+        from vlmplan.tracking import Tracker
+
+        tracker = Tracker(cfg, model.describe(), {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget})
+        killed = tracker.mark_orphans_killed()
+        if killed:
+            log.warning("%s: marked %d run(s) left RUNNING by an earlier process as KILLED", name, killed)
+        if not cfg.rerun:
+            done = tracker.finished_trials()
+            todo = [i for i in todo if i not in done]
+            if len(todo) < cfg.trials:
+                log.info("%s: %d of %d trials already recorded; running %d", name, cfg.trials - len(todo), cfg.trials, len(todo))
+        if not todo:
+            outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
+            return ScenarioResult((), scenario_metrics(outcomes), out_dir, tracker.uri, None)
+        tracker.resume_or_start_scenario(cfg.rerun)
+
     local = threading.local()
     runners: list[TrialRunner] = []
     lock = threading.Lock()
+    progress = _progress(name, cfg.trials, len(todo))
 
     def runner() -> TrialRunner:
         if not hasattr(local, "runner"):
-            local.runner = TrialRunner(
-                task, model, spec, cfg.render.width, cfg.render.height, cfg.max_plan_actions
-            )
+            local.runner = TrialRunner(task, model, spec, cfg.render.width, cfg.render.height, cfg.max_plan_actions)
             with lock:
                 runners.append(local.runner)
         return local.runner
@@ -64,42 +86,61 @@ def run_scenario(
         trial_dir = out_dir / "trials" / f"{index:02d}"
         record.write(trial_dir / "trial.json")
         if cfg.record.images:
-            for name, png in images.items():
-                write_atomic(trial_dir / name, png)
+            for image_name, png in images.items():
+                write_atomic(trial_dir / image_name, png)
+        if tracker is not None:
+            tracker.log_trial(record, images, cfg.record.images)
         if on_trial is not None:
             on_trial(record, images)
+        with lock:
+            progress.add(record)
         return record
 
-    indices = list(range(cfg.trials))
     try:
         if cfg.trial_workers > 1:
-            with ThreadPoolExecutor(
-                max_workers=cfg.trial_workers, thread_name_prefix="trial"
-            ) as pool:
-                records = list(pool.map(one, indices))
+            with ThreadPoolExecutor(max_workers=cfg.trial_workers, thread_name_prefix="trial") as pool:
+                records = list(pool.map(one, todo))
         else:
-            records = [one(i) for i in indices]
+            records = [one(i) for i in todo]
+    except BaseException:
+        if tracker is not None:
+            tracker.fail_scenario()
+        raise
     finally:
+        progress.close()
         for r in runners:
             r.close()
-    metrics = scenario_metrics(records)
-    write_atomic(
-        out_dir / "scenario.json",
-        json.dumps(
-            {
-                "env": task.id,
-                "model": model.id,
-                "planner": spec.id,
-                "horizon": spec.horizon,
-                "warm_start": spec.warm_start,
-                "budget": spec.budget,
-                **metrics.as_dict(),
-                **model.describe(),
-            },
-            indent=2,
-        ),
-    )
-    return ScenarioResult(tuple(records), metrics, out_dir)
+    outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials] if tracker is not None else records
+    metrics = scenario_metrics(outcomes)
+    if tracker is not None:
+        tracker.finish_scenario(metrics)
+    write_atomic(out_dir / "scenario.json", json.dumps(
+        {"env": task.id, "model": model.id, "planner": spec.id, "horizon": spec.horizon,
+         "warm_start": spec.warm_start, "budget": spec.budget, **metrics.as_dict(), **model.describe(),
+         "mlflow_run_id": tracker.scenario_run_id if tracker else None}, indent=2))
+    return ScenarioResult(tuple(records), metrics, out_dir, tracker.uri if tracker else None,
+                          tracker.scenario_run_id if tracker else None)
+
+
+class _progress:
+    """A progress bar per job on stderr: trials done of total, running TCR, ETA."""
+
+    def __init__(self, name: str, total: int, todo: int) -> None:
+        from tqdm import tqdm
+
+        self.done = self.completed = self.valid = 0
+        self.bar = tqdm(total=total, initial=total - todo, desc=name, unit="trial", file=sys.stderr,
+                        dynamic_ncols=True, mininterval=1.0, disable=None, leave=True)
+
+    def add(self, record: TrialRecord) -> None:
+        self.done += 1
+        self.valid += record.valid
+        self.completed += record.valid and record.metrics.task_completed
+        self.bar.set_postfix_str(f"TCR {self.completed / self.valid:.2f}" if self.valid else "TCR -", refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def format_metrics(m: ScenarioMetrics) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import random
+import threading
 import time
 from typing import Any
 
@@ -23,8 +24,9 @@ class OracleModel:
     def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
         self.id = options.get("id", "oracle")
         self.options = options
-        self._search: dict[str, OracleSearch] = {}
+        self._local = threading.local()  # each trial thread plans on its own scratch scene
         self._plans: dict[bytes, tuple[Action, ...]] = {}
+        self._lock = threading.Lock()
 
     def check_ready(self) -> None:
         return None
@@ -35,17 +37,19 @@ class OracleModel:
     def plan(self, query: Query) -> tuple[list[Action], str]:
         ctx = query.context
         key = _state_key(ctx.task.id, ctx.executor.scene.state_bytes(), ctx.executed)
-        if key in self._plans:  # a state the oracle has planned from or through already
-            return list(self._plans[key]), "the rest of a plan already found from this state"
-        search = self._search.get(ctx.task.id)
+        with self._lock:
+            known = self._plans.get(key)
+        if known is not None:  # a state the oracle has planned from or through already
+            return list(known), "the rest of a plan already found from this state"
+        searches = self._local.__dict__.setdefault("searches", {})
+        search = searches.get(ctx.task.id)
         if search is None:
-            search = self._search[ctx.task.id] = OracleSearch(ctx.task)
+            search = searches[ctx.task.id] = OracleSearch(ctx.task)
         found = search.plan(ctx.executor, ctx.executed)
-        self._plans[key] = tuple(found.actions)
-        for state, events, next_index in found.checkpoints:
-            self._plans.setdefault(
-                _state_key(ctx.task.id, state, events), tuple(found.actions[next_index:])
-            )
+        with self._lock:
+            self._plans[key] = tuple(found.actions)
+            for state, events, next_index in found.checkpoints:
+                self._plans.setdefault(_state_key(ctx.task.id, state, events), tuple(found.actions[next_index:]))
         reasoning = "Oracle: an order that satisfies every rule, with placements checked by the motion planner."
         if found.note:
             reasoning += " " + found.note

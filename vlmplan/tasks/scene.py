@@ -6,6 +6,7 @@ reset, motion and rendering reuse it instead of rebuilding anything per trial or
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import sys
@@ -158,7 +159,9 @@ class Scene:
         import mujoco
 
         self.task = task
-        self.model = compiled_model(task)
+        # A scene's own copy of the compiled model: collision checks switch contact bits on it,
+        # so scenes in parallel threads must not share one.
+        self.model = copy.deepcopy(compiled_model(task))
         self.data = mujoco.MjData(self.model)
         self.held: str | None = None
         m = self.model

@@ -1,0 +1,166 @@
+"""MLflow records of sweeps: layout, resume, concurrent writers, a kill mid-sweep, HTTP."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+TRIAL_METRICS = {
+    "goal_achieved", "task_completed", "final_plan_correct", "positive_corrections", "possible_positive_corrections",
+    "negative_corrections", "possible_negative_corrections", "queries", "generation_failures", "actions_executed",
+    "actions_failed", "prompt_tokens", "completion_tokens", "cost_usd", "cache_hits", "wall_s", "model_s", "motion_s",
+    "render_s", "robot_s", "violations",
+}
+SCENARIO_PARAMS = {"env", "model", "planner", "horizon", "warm_start", "budget", "trials", "seed", "vlmplan_version",
+                   "git_commit", "model_string", "endpoint"}
+
+
+def vlmplan(cwd: Path, *overrides: str, timeout: float = 900, **popen) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vlmplan", *overrides], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, **popen)
+
+
+def runs(uri: str, experiment: str = "vlmplan"):
+    from mlflow.entities import ViewType
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return client, []
+    return client, list(client.search_runs([exp.experiment_id], "", ViewType.ALL, 5000))
+
+
+def by_kind(all_runs, kind):
+    return [r for r in all_runs if r.data.tags.get("vlmplan.kind") == kind]
+
+
+@pytest.mark.slow
+def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = ["-m", "env=glob(*)", "planner=cl_short,cl_half", "model=oracle", "trials=2", f"tracking.uri={uri}",
+            f"cache.dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    first = vlmplan(tmp_path, *args)
+    assert first.returncode == 0, first.stderr[-3000:]
+    client, all_runs = runs(uri)
+    scenarios, trials = by_kind(all_runs, "scenario"), by_kind(all_runs, "trial")
+    assert len(scenarios) == 8 and len(trials) == 16
+    names = {s.info.run_name for s in scenarios}
+    assert "ycb_hard/oracle/cl_half" in names
+    for s in scenarios:
+        assert s.info.status == "FINISHED"
+        assert SCENARIO_PARAMS <= set(s.data.params)
+        assert {"GAR", "TCR", "CFP", "NCR", "n_valid", "n_invalid"} <= set(s.data.metrics)
+        assert "PCR" not in s.data.metrics  # undefined for the oracle: nothing to correct
+        assert s.data.metrics["TCR"] == 1.0 and s.data.metrics["n_valid"] == 2
+        assert "config.yaml" in {a.path for a in client.list_artifacts(s.info.run_id)}
+    parents = {s.info.run_id for s in scenarios}
+    for t in trials:
+        tags = t.data.tags
+        assert tags["mlflow.parentRunId"] in parents
+        assert tags["vlmplan.valid"] == "true" and tags["vlmplan.invalid_reason"] == ""
+        assert tags["vlmplan.trial"] in {"0", "1"}
+        assert TRIAL_METRICS <= set(t.data.metrics) and SCENARIO_PARAMS <= set(t.data.params)
+        assert "trial.json" in {a.path for a in client.list_artifacts(t.info.run_id)}
+    history = client.get_metric_history(trials[0].info.run_id, "violations")
+    assert [m.step for m in history] == list(range(len(history))) and history
+
+    again = vlmplan(tmp_path, *args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "already recorded" in again.stdout
+    assert len(runs(uri)[1]) == 24
+
+
+def test_joblib_jobs_and_trial_workers_write_one_store_at_once(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    result = vlmplan(tmp_path, "-m", "env=cube_easy,ycb_easy", "planner=ol", "model=oracle", "trials=3",
+                     "trial_workers=3", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"tracking.uri={uri}",
+                     f"hydra.sweep.dir={tmp_path / 'multirun'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, all_runs = runs(uri)
+    trials = by_kind(all_runs, "trial")
+    assert len(by_kind(all_runs, "scenario")) == 2 and len(trials) == 6
+    assert all(t.info.status == "FINISHED" for t in all_runs)
+    assert Counter((t.data.params["env"], t.data.tags["vlmplan.trial"]) for t in trials) == Counter(
+        {(e, str(i)): 1 for e in ("cube_easy", "ycb_easy") for i in range(3)})
+
+
+@pytest.mark.slow
+def test_kill_mid_sweep_then_rerun_records_each_trial_once(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = ["-m", "env=cube_easy,ycb_hard", "planner=ol", "model=oracle", "trials=4", f"tracking.uri={uri}",
+            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    proc = subprocess.Popen([sys.executable, "-m", "vlmplan", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline:
+            time.sleep(0.5)
+            if (tmp_path / "mlflow.db").exists():
+                done = [r for r in by_kind(runs(uri)[1], "trial") if r.info.status == "FINISHED"]
+                if len(done) >= 2:
+                    break
+        else:
+            pytest.fail("the sweep recorded no trial in time")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    killed_mid = len(by_kind(runs(uri)[1], "trial"))
+    assert 2 <= killed_mid < 8
+    rerun = vlmplan(tmp_path, *args)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    _, all_runs = runs(uri)
+    finished = [r for r in by_kind(all_runs, "trial") if r.info.status == "FINISHED"]
+    assert Counter((r.data.params["env"], r.data.tags["vlmplan.trial"]) for r in finished) == Counter(
+        {(e, str(i)): 1 for e in ("cube_easy", "ycb_hard") for i in range(4)})
+    assert all(r.info.status in ("FINISHED", "KILLED") for r in all_runs)
+    scenarios = by_kind(all_runs, "scenario")
+    assert len(scenarios) == 2 and all(s.info.status == "FINISHED" and s.data.metrics["n_valid"] == 4 for s in scenarios)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_sweep_logs_over_http_to_an_mlflow_server(tmp_path):
+    port = _free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
+         "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}", "--artifacts-destination",
+         str(tmp_path / "artifacts"), "--workers", "1"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    uri = f"http://127.0.0.1:{port}"
+    try:
+        import urllib.request
+
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                urllib.request.urlopen(uri + "/health", timeout=2)
+                break
+            except OSError:
+                time.sleep(0.5)
+        else:
+            pytest.fail("mlflow server did not start")
+        result = vlmplan(tmp_path, "-m", "env=cube_easy", "planner=ol,cl_full", "model=oracle", "trials=2",
+                         f"tracking.uri={uri}", f"hydra.sweep.dir={tmp_path / 'multirun'}")
+        assert result.returncode == 0, result.stderr[-3000:]
+        client, all_runs = runs(uri)
+        trials = by_kind(all_runs, "trial")
+        assert len(by_kind(all_runs, "scenario")) == 2 and len(trials) == 4
+        assert "trial.json" in {a.path for a in client.list_artifacts(trials[0].info.run_id)}
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
