@@ -26,8 +26,9 @@ render:
   width: 640
   height: 480
 record:
-  video: false
-  images: true
+  video: false        # true: an animated GIF of each trial's executed motion (front view)
+  video_fps: 4        # frames per second of robot time
+  images: true        # store the PNGs sent to the model
 
 hydra:
   run:

@@ -22,12 +22,13 @@ def test_main_command_runs_a_scenario(tmp_path):
         ],
         capture_output=True,
         text=True,
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=tmp_path,
         timeout=300,
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "cube_easy/oracle/cl_short: GAR 1.000  TCR 1.000  CFP 1.000" in run.stdout
     assert "records:" in run.stdout
+    assert (tmp_path / "mlflow.db").exists()  # the default store: mlflow.db where the command runs
     scenario = json.loads((tmp_path / "run" / "scenario.json").read_text())
     assert scenario["n_valid"] == 2 and scenario["budget"] == 14
     trial = json.loads((tmp_path / "run" / "trials" / "01" / "trial.json").read_text())
@@ -47,7 +48,7 @@ def test_main_command_rejects_a_missing_key_before_any_trial(tmp_path):
         ],
         capture_output=True,
         text=True,
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=tmp_path,
         env=env,
         timeout=120,
     )

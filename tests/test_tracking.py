@@ -14,26 +14,66 @@ from pathlib import Path
 import pytest
 
 TRIAL_METRICS = {
-    "goal_achieved", "task_completed", "final_plan_correct", "positive_corrections", "possible_positive_corrections",
-    "negative_corrections", "possible_negative_corrections", "queries", "generation_failures", "actions_executed",
-    "actions_failed", "prompt_tokens", "completion_tokens", "cost_usd", "cache_hits", "wall_s", "model_s", "motion_s",
-    "render_s", "robot_s", "violations",
+    "goal_achieved",
+    "task_completed",
+    "final_plan_correct",
+    "positive_corrections",
+    "possible_positive_corrections",
+    "negative_corrections",
+    "possible_negative_corrections",
+    "queries",
+    "generation_failures",
+    "actions_executed",
+    "actions_failed",
+    "prompt_tokens",
+    "completion_tokens",
+    "cost_usd",
+    "cache_hits",
+    "wall_s",
+    "model_s",
+    "motion_s",
+    "render_s",
+    "robot_s",
+    "violations",
 }
-SCENARIO_PARAMS = {"env", "model", "planner", "horizon", "warm_start", "budget", "trials", "seed", "vlmplan_version",
-                   "git_commit", "model_string", "endpoint"}
+SCENARIO_PARAMS = {
+    "env",
+    "model",
+    "planner",
+    "horizon",
+    "warm_start",
+    "budget",
+    "trials",
+    "seed",
+    "vlmplan_version",
+    "git_commit",
+    "model_string",
+    "endpoint",
+}
 
 
-def vlmplan(cwd: Path, *overrides: str, timeout: float = 900, **popen) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vlmplan", *overrides], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, **popen)
+def vlmplan(
+    cwd: Path, *overrides: str, timeout: float = 900, **popen
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "vlmplan", *overrides],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **popen,
+    )
 
 
 def runs(uri: str, experiment: str = "vlmplan"):
     from mlflow.entities import ViewType
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(experiment)
+    from vlmplan.tracking import _store_init_lock
+
+    with _store_init_lock(uri):  # as vlmplan's writers do: never read a store mid-creation
+        client = MlflowClient(tracking_uri=uri)
+        exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return client, []
     return client, list(client.search_runs([exp.experiment_id], "", ViewType.ALL, 5000))
@@ -46,8 +86,16 @@ def by_kind(all_runs, kind):
 @pytest.mark.slow
 def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    args = ["-m", "env=glob(*)", "planner=cl_short,cl_half", "model=oracle", "trials=2", f"tracking.uri={uri}",
-            f"cache.dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    args = [
+        "-m",
+        "env=glob(*)",
+        "planner=cl_short,cl_half",
+        "model=oracle",
+        "trials=2",
+        f"tracking.uri={uri}",
+        f"cache.dir={tmp_path / 'cache'}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    ]
     first = vlmplan(tmp_path, *args)
     assert first.returncode == 0, first.stderr[-3000:]
     client, all_runs = runs(uri)
@@ -57,7 +105,7 @@ def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_
     assert "ycb_hard/oracle/cl_half" in names
     for s in scenarios:
         assert s.info.status == "FINISHED"
-        assert SCENARIO_PARAMS <= set(s.data.params)
+        assert set(s.data.params) >= SCENARIO_PARAMS
         assert {"GAR", "TCR", "CFP", "NCR", "n_valid", "n_invalid"} <= set(s.data.metrics)
         assert "PCR" not in s.data.metrics  # undefined for the oracle: nothing to correct
         assert s.data.metrics["TCR"] == 1.0 and s.data.metrics["n_valid"] == 2
@@ -68,7 +116,7 @@ def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_
         assert tags["mlflow.parentRunId"] in parents
         assert tags["vlmplan.valid"] == "true" and tags["vlmplan.invalid_reason"] == ""
         assert tags["vlmplan.trial"] in {"0", "1"}
-        assert TRIAL_METRICS <= set(t.data.metrics) and SCENARIO_PARAMS <= set(t.data.params)
+        assert set(t.data.metrics) >= TRIAL_METRICS and set(t.data.params) >= SCENARIO_PARAMS
         assert "trial.json" in {a.path for a in client.list_artifacts(t.info.run_id)}
     history = client.get_metric_history(trials[0].info.run_id, "violations")
     assert [m.step for m in history] == list(range(len(history))) and history
@@ -81,25 +129,48 @@ def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_
 
 def test_joblib_jobs_and_trial_workers_write_one_store_at_once(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    result = vlmplan(tmp_path, "-m", "env=cube_easy,ycb_easy", "planner=ol", "model=oracle", "trials=3",
-                     "trial_workers=3", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"tracking.uri={uri}",
-                     f"hydra.sweep.dir={tmp_path / 'multirun'}")
+    result = vlmplan(
+        tmp_path,
+        "-m",
+        "env=cube_easy,ycb_easy",
+        "planner=ol",
+        "model=oracle",
+        "trials=3",
+        "trial_workers=3",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     _, all_runs = runs(uri)
     trials = by_kind(all_runs, "trial")
     assert len(by_kind(all_runs, "scenario")) == 2 and len(trials) == 6
     assert all(t.info.status == "FINISHED" for t in all_runs)
     assert Counter((t.data.params["env"], t.data.tags["vlmplan.trial"]) for t in trials) == Counter(
-        {(e, str(i)): 1 for e in ("cube_easy", "ycb_easy") for i in range(3)})
+        {(e, str(i)): 1 for e in ("cube_easy", "ycb_easy") for i in range(3)}
+    )
 
 
 @pytest.mark.slow
 def test_kill_mid_sweep_then_rerun_records_each_trial_once(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    args = ["-m", "env=cube_easy,ycb_hard", "planner=ol", "model=oracle", "trials=4", f"tracking.uri={uri}",
-            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
-    proc = subprocess.Popen([sys.executable, "-m", "vlmplan", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    args = [
+        "-m",
+        "env=cube_easy,ycb_hard",
+        "planner=ol",
+        "model=oracle",
+        "trials=4",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vlmplan", *args],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.time() + 300
     try:
         while time.time() < deadline:
@@ -119,11 +190,14 @@ def test_kill_mid_sweep_then_rerun_records_each_trial_once(tmp_path):
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     _, all_runs = runs(uri)
     finished = [r for r in by_kind(all_runs, "trial") if r.info.status == "FINISHED"]
-    assert Counter((r.data.params["env"], r.data.tags["vlmplan.trial"]) for r in finished) == Counter(
-        {(e, str(i)): 1 for e in ("cube_easy", "ycb_hard") for i in range(4)})
+    assert Counter(
+        (r.data.params["env"], r.data.tags["vlmplan.trial"]) for r in finished
+    ) == Counter({(e, str(i)): 1 for e in ("cube_easy", "ycb_hard") for i in range(4)})
     assert all(r.info.status in ("FINISHED", "KILLED") for r in all_runs)
     scenarios = by_kind(all_runs, "scenario")
-    assert len(scenarios) == 2 and all(s.info.status == "FINISHED" and s.data.metrics["n_valid"] == 4 for s in scenarios)
+    assert len(scenarios) == 2 and all(
+        s.info.status == "FINISHED" and s.data.metrics["n_valid"] == 4 for s in scenarios
+    )
 
 
 def _free_port() -> int:
@@ -136,10 +210,26 @@ def _free_port() -> int:
 def test_sweep_logs_over_http_to_an_mlflow_server(tmp_path):
     port = _free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-         "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}", "--artifacts-destination",
-         str(tmp_path / "artifacts"), "--workers", "1"],
-        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--backend-store-uri",
+            f"sqlite:///{tmp_path / 'server.db'}",
+            "--artifacts-destination",
+            str(tmp_path / "artifacts"),
+            "--workers",
+            "1",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     uri = f"http://127.0.0.1:{port}"
     try:
@@ -154,8 +244,16 @@ def test_sweep_logs_over_http_to_an_mlflow_server(tmp_path):
                 time.sleep(0.5)
         else:
             pytest.fail("mlflow server did not start")
-        result = vlmplan(tmp_path, "-m", "env=cube_easy", "planner=ol,cl_full", "model=oracle", "trials=2",
-                         f"tracking.uri={uri}", f"hydra.sweep.dir={tmp_path / 'multirun'}")
+        result = vlmplan(
+            tmp_path,
+            "-m",
+            "env=cube_easy",
+            "planner=ol,cl_full",
+            "model=oracle",
+            "trials=2",
+            f"tracking.uri={uri}",
+            f"hydra.sweep.dir={tmp_path / 'multirun'}",
+        )
         assert result.returncode == 0, result.stderr[-3000:]
         client, all_runs = runs(uri)
         trials = by_kind(all_runs, "trial")
@@ -164,3 +262,44 @@ def test_sweep_logs_over_http_to_an_mlflow_server(tmp_path):
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
+
+
+def test_video_of_the_executed_motion_is_stored_with_the_trial(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    result = vlmplan(
+        tmp_path,
+        "env=cube_easy",
+        "model=oracle",
+        "planner=ol",
+        "trials=1",
+        "record.video=true",
+        "record.video_fps=2",
+        "render.width=160",
+        "render.height=120",
+        f"tracking.uri={uri}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    from PIL import Image
+
+    gif = tmp_path / "run" / "trials" / "00" / "motion.gif"
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames > 20 and im.size == (160, 120)
+    client, all_runs = runs(uri)
+    trial = by_kind(all_runs, "trial")[0]
+    assert {"trial.json", "motion.gif"} <= {
+        a.path for a in client.list_artifacts(trial.info.run_id)
+    }
+    # Off by default.
+    plain = vlmplan(
+        tmp_path,
+        "env=cube_easy",
+        "model=oracle",
+        "planner=ol",
+        "trials=1",
+        "tracking.enabled=false",
+        f"hydra.run.dir={tmp_path / 'plain'}",
+    )
+    assert (
+        plain.returncode == 0 and not (tmp_path / "plain" / "trials" / "00" / "motion.gif").exists()
+    )

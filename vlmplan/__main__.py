@@ -45,5 +45,6 @@ def main(cfg: DictConfig) -> None:
         run = f", scenario run {result.scenario_run_id}" if result.scenario_run_id else ""
         print(f"mlflow: {result.tracking_uri}, experiment {cfg.tracking.experiment!r}{run}")
 
+
 if __name__ == "__main__":
     main()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -12,7 +13,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from vlmplan.metrics import ScenarioMetrics, scenario_metrics
+from vlmplan.metrics import ScenarioMetrics, TrialOutcome, scenario_metrics
 from vlmplan.models import build_model
 from vlmplan.models.base import PlannerModel
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
@@ -43,7 +44,9 @@ def prepare_model(cfg: DictConfig) -> PlannerModel:
     return model
 
 
-def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None) -> ScenarioResult:
+def run_scenario(
+    cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None
+) -> ScenarioResult:
     """Run the job's trials (those not yet recorded, unless ``rerun``), record each, and
     return the scenario's metrics over all of its finished trials."""
     task = get_task(cfg.env.id)
@@ -55,18 +58,30 @@ def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = No
     if cfg.tracking.enabled:
         from vlmplan.tracking import Tracker
 
-        tracker = Tracker(cfg, model.describe(), {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget})
+        tracker = Tracker(
+            cfg,
+            model.describe(),
+            {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget},
+        )
         killed = tracker.mark_orphans_killed()
         if killed:
-            log.warning("%s: marked %d run(s) left RUNNING by an earlier process as KILLED", name, killed)
+            log.warning(
+                "%s: marked %d run(s) left RUNNING by an earlier process as KILLED", name, killed
+            )
         if not cfg.rerun:
             done = tracker.finished_trials()
             todo = [i for i in todo if i not in done]
             if len(todo) < cfg.trials:
-                log.info("%s: %d of %d trials already recorded; running %d", name, cfg.trials - len(todo), cfg.trials, len(todo))
+                log.info(
+                    "%s: %d of %d trials already recorded; running %d",
+                    name,
+                    cfg.trials - len(todo),
+                    cfg.trials,
+                    len(todo),
+                )
         if not todo:
-            outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
-            return ScenarioResult((), scenario_metrics(outcomes), out_dir, tracker.uri, None)
+            recorded = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
+            return ScenarioResult((), scenario_metrics(recorded), out_dir, tracker.uri, None)
         tracker.resume_or_start_scenario(cfg.rerun)
 
     local = threading.local()
@@ -76,17 +91,32 @@ def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = No
 
     def runner() -> TrialRunner:
         if not hasattr(local, "runner"):
-            local.runner = TrialRunner(task, model, spec, cfg.render.width, cfg.render.height, cfg.max_plan_actions)
+            local.runner = TrialRunner(
+                task,
+                model,
+                spec,
+                cfg.render.width,
+                cfg.render.height,
+                cfg.max_plan_actions,
+                cfg.record.video_fps if cfg.record.video else 0.0,
+            )
             with lock:
                 runners.append(local.runner)
         return local.runner
 
+    review = getattr(model, "review", None)  # replay: where the outcome differs from the record
+
     def one(index: int) -> TrialRecord:
         record, images = runner().run(index)
+        if review is not None:
+            differences = review(record)
+            for line in differences:
+                log.warning("%s: %s", name, line)
+            record = dataclasses.replace(record, notes=(*record.notes, *differences))
         trial_dir = out_dir / "trials" / f"{index:02d}"
         record.write(trial_dir / "trial.json")
-        if cfg.record.images:
-            for image_name, png in images.items():
+        for image_name, png in images.items():
+            if cfg.record.images or image_name == "motion.gif":
                 write_atomic(trial_dir / image_name, png)
         if tracker is not None:
             tracker.log_trial(record, images, cfg.record.images)
@@ -96,12 +126,17 @@ def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = No
             progress.add(record)
         return record
 
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     try:
-        if cfg.trial_workers > 1:
-            with ThreadPoolExecutor(max_workers=cfg.trial_workers, thread_name_prefix="trial") as pool:
-                records = list(pool.map(one, todo))
-        else:
-            records = [one(i) for i in todo]
+        with logging_redirect_tqdm():  # log lines print above the bar instead of through it
+            if cfg.trial_workers > 1:
+                with ThreadPoolExecutor(
+                    max_workers=cfg.trial_workers, thread_name_prefix="trial"
+                ) as pool:
+                    records = list(pool.map(one, todo))
+            else:
+                records = [one(i) for i in todo]
     except BaseException:
         if tracker is not None:
             tracker.fail_scenario()
@@ -110,16 +145,36 @@ def run_scenario(cfg: DictConfig, out_dir: Path, model: PlannerModel | None = No
         progress.close()
         for r in runners:
             r.close()
-    outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials] if tracker is not None else records
+    outcomes: list[TrialOutcome] | list[TrialRecord] = records
+    if tracker is not None:
+        outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
     metrics = scenario_metrics(outcomes)
     if tracker is not None:
         tracker.finish_scenario(metrics)
-    write_atomic(out_dir / "scenario.json", json.dumps(
-        {"env": task.id, "model": model.id, "planner": spec.id, "horizon": spec.horizon,
-         "warm_start": spec.warm_start, "budget": spec.budget, **metrics.as_dict(), **model.describe(),
-         "mlflow_run_id": tracker.scenario_run_id if tracker else None}, indent=2))
-    return ScenarioResult(tuple(records), metrics, out_dir, tracker.uri if tracker else None,
-                          tracker.scenario_run_id if tracker else None)
+    write_atomic(
+        out_dir / "scenario.json",
+        json.dumps(
+            {
+                "env": task.id,
+                "model": model.id,
+                "planner": spec.id,
+                "horizon": spec.horizon,
+                "warm_start": spec.warm_start,
+                "budget": spec.budget,
+                **metrics.as_dict(),
+                **model.describe(),
+                "mlflow_run_id": tracker.scenario_run_id if tracker else None,
+            },
+            indent=2,
+        ),
+    )
+    return ScenarioResult(
+        tuple(records),
+        metrics,
+        out_dir,
+        tracker.uri if tracker else None,
+        tracker.scenario_run_id if tracker else None,
+    )
 
 
 class _progress:
@@ -129,14 +184,25 @@ class _progress:
         from tqdm import tqdm
 
         self.done = self.completed = self.valid = 0
-        self.bar = tqdm(total=total, initial=total - todo, desc=name, unit="trial", file=sys.stderr,
-                        dynamic_ncols=True, mininterval=1.0, disable=None, leave=True)
+        self.bar = tqdm(
+            total=total,
+            initial=total - todo,
+            desc=name,
+            unit="trial",
+            file=sys.stderr,
+            dynamic_ncols=True,
+            mininterval=1.0,
+            disable=None,
+            leave=True,
+        )
 
     def add(self, record: TrialRecord) -> None:
         self.done += 1
         self.valid += record.valid
         self.completed += record.valid and record.metrics.task_completed
-        self.bar.set_postfix_str(f"TCR {self.completed / self.valid:.2f}" if self.valid else "TCR -", refresh=False)
+        self.bar.set_postfix_str(
+            f"TCR {self.completed / self.valid:.2f}" if self.valid else "TCR -", refresh=False
+        )
         self.bar.update(1)
 
     def close(self) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import logging
@@ -32,7 +33,13 @@ from vlmplan.records import TrialMetrics, TrialRecord
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-KIND, TRIAL, VALID, REASON, CONFIG = "vlmplan.kind", "vlmplan.trial", "vlmplan.valid", "vlmplan.invalid_reason", "vlmplan.config_hash"
+KIND, TRIAL, VALID, REASON, CONFIG = (
+    "vlmplan.kind",
+    "vlmplan.trial",
+    "vlmplan.valid",
+    "vlmplan.invalid_reason",
+    "vlmplan.config_hash",
+)
 PARENT = "mlflow.parentRunId"
 # Keys that do not change what a trial does, left out of the config hash.
 _NOT_IN_HASH = ("trials", "trial_workers", "rerun", "tracking", "cache", "record")
@@ -41,7 +48,11 @@ _MODEL_NOT_IN_HASH = ("timeout", "num_retries")
 
 def tracking_uri(cfg: DictConfig) -> str:
     """``MLFLOW_TRACKING_URI`` if set, else ``tracking.uri``, else ``mlflow.db`` here."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or cfg.tracking.uri or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+    return (
+        os.environ.get("MLFLOW_TRACKING_URI")
+        or cfg.tracking.uri
+        or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+    )
 
 
 def config_hash(cfg: DictConfig) -> str:
@@ -58,8 +69,13 @@ def config_hash(cfg: DictConfig) -> str:
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -72,8 +88,20 @@ def _retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
             return fn()
         except Exception as err:
             text = str(err).lower()
-            transient = any(s in text for s in ("database is locked", "locked", "busy", "timed out", "connection",
-                                                "temporarily", "503", "502", "429"))
+            transient = any(
+                s in text
+                for s in (
+                    "database is locked",
+                    "locked",
+                    "busy",
+                    "timed out",
+                    "connection",
+                    "temporarily",
+                    "503",
+                    "502",
+                    "429",
+                )
+            )
             if not transient or attempt == attempts - 1:
                 raise
             delay = min(5.0, 0.05 * 2**attempt) * (0.5 + random.random())
@@ -101,7 +129,9 @@ def _store_init_lock(uri: str):
 class Tracker:
     """The MLflow side of one job: its scenario run and its trial runs."""
 
-    def __init__(self, cfg: DictConfig, model_info: dict[str, str], planner: dict[str, Any]) -> None:
+    def __init__(
+        self, cfg: DictConfig, model_info: dict[str, str], planner: dict[str, Any]
+    ) -> None:
         import mlflow
         from mlflow.tracking import MlflowClient
 
@@ -115,9 +145,13 @@ class Tracker:
         # collide (MLflow's migrations are not concurrent-safe), so they take turns.
         with _store_init_lock(self.uri):
             self.client = MlflowClient(tracking_uri=self.uri)
-            experiment = _retrying("get experiment", lambda: self.client.get_experiment_by_name(name))
+            experiment = _retrying(
+                "get experiment", lambda: self.client.get_experiment_by_name(name)
+            )
             if experiment is None:
-                self.experiment_id = _retrying("create experiment", lambda: self.client.create_experiment(name))
+                self.experiment_id = _retrying(
+                    "create experiment", lambda: self.client.create_experiment(name)
+                )
             else:
                 self.experiment_id = experiment.experiment_id
         self.params = {
@@ -138,13 +172,23 @@ class Tracker:
         self.scenario_run_id: str | None = None
 
     # -- resume --------------------------------------------------------------------------------
-    def _search(self, filter_string: str, view: str = "active"):
+    def _search(self, filter_string: str) -> list:
         from mlflow.entities import ViewType
 
-        runs, token = [], None
+        runs: list = []
+        token: str | None = None
         while True:
-            page = _retrying("search runs", lambda: self.client.search_runs(
-                [self.experiment_id], filter_string, ViewType.ACTIVE_ONLY, 1000, page_token=token))
+            page = _retrying(
+                "search runs",
+                functools.partial(
+                    self.client.search_runs,
+                    [self.experiment_id],
+                    filter_string,
+                    ViewType.ACTIVE_ONLY,
+                    1000,
+                    page_token=token,
+                ),
+            )
             runs.extend(page)
             token = page.token
             if not token:
@@ -152,7 +196,9 @@ class Tracker:
 
     def finished_trials(self) -> dict[int, Any]:
         """Trial index -> finished trial run, for this config."""
-        runs = self._search(f"tags.`{KIND}` = 'trial' and tags.`{CONFIG}` = '{self.hash}' and attributes.status = 'FINISHED'")
+        runs = self._search(
+            f"tags.`{KIND}` = 'trial' and tags.`{CONFIG}` = '{self.hash}' and attributes.status = 'FINISHED'"
+        )
         out: dict[int, Any] = {}
         for run in runs:
             out.setdefault(int(run.data.tags[TRIAL]), run)
@@ -162,7 +208,10 @@ class Tracker:
         """Runs of this config left RUNNING by a killed process are marked KILLED (not counted)."""
         runs = self._search(f"tags.`{CONFIG}` = '{self.hash}' and attributes.status = 'RUNNING'")
         for run in runs:
-            _retrying("mark killed", lambda r=run: self.client.set_terminated(r.info.run_id, "KILLED"))
+            _retrying(
+                "mark killed",
+                functools.partial(self.client.set_terminated, run.info.run_id, "KILLED"),
+            )
         return len(runs)
 
     # -- writing -------------------------------------------------------------------------------
@@ -172,7 +221,10 @@ class Tracker:
             runs = self._search(f"tags.`{KIND}` = 'scenario' and tags.`{CONFIG}` = '{self.hash}'")
             if runs:
                 run = max(runs, key=lambda r: r.info.start_time)
-                _retrying("reopen scenario run", lambda: self.client.update_run(run.info.run_id, status="RUNNING"))
+                _retrying(
+                    "reopen scenario run",
+                    lambda: self.client.update_run(run.info.run_id, status="RUNNING"),
+                )
                 self.scenario_run_id = run.info.run_id
                 return run.info.run_id
         return self.start_scenario()
@@ -182,30 +234,43 @@ class Tracker:
         out = []
         for index, run in sorted(self.finished_trials().items()):
             m = run.data.metrics
-            out.append(TrialOutcome(
-                index,
-                run.data.tags.get(VALID) == "true",
-                TrialMetrics(
-                    goal_achieved=bool(m.get("goal_achieved", 0.0)),
-                    task_completed=bool(m.get("task_completed", 0.0)),
-                    final_plan_correct=bool(m.get("final_plan_correct", 0.0)),
-                    violations=(),
-                    positive_corrections=int(m.get("positive_corrections", 0)),
-                    possible_positive_corrections=int(m.get("possible_positive_corrections", 0)),
-                    negative_corrections=int(m.get("negative_corrections", 0)),
-                    possible_negative_corrections=int(m.get("possible_negative_corrections", 0)),
-                ),
-            ))
+            out.append(
+                TrialOutcome(
+                    index,
+                    run.data.tags.get(VALID) == "true",
+                    TrialMetrics(
+                        goal_achieved=bool(m.get("goal_achieved", 0.0)),
+                        task_completed=bool(m.get("task_completed", 0.0)),
+                        final_plan_correct=bool(m.get("final_plan_correct", 0.0)),
+                        violations=(),
+                        positive_corrections=int(m.get("positive_corrections", 0)),
+                        possible_positive_corrections=int(
+                            m.get("possible_positive_corrections", 0)
+                        ),
+                        negative_corrections=int(m.get("negative_corrections", 0)),
+                        possible_negative_corrections=int(
+                            m.get("possible_negative_corrections", 0)
+                        ),
+                    ),
+                )
+            )
         return out
 
     def start_scenario(self) -> str:
         from mlflow.entities import Param
 
         tags = {KIND: "scenario", CONFIG: self.hash, "mlflow.runName": self.run_name}
-        run = _retrying("create scenario run", lambda: self.client.create_run(self.experiment_id, tags=tags, run_name=self.run_name))
+        run = _retrying(
+            "create scenario run",
+            lambda: self.client.create_run(self.experiment_id, tags=tags, run_name=self.run_name),
+        )
         run_id = run.info.run_id
-        _retrying("log scenario params", lambda: self.client.log_batch(
-            run_id, params=[Param(k, v) for k, v in self.params.items()]))
+        _retrying(
+            "log scenario params",
+            lambda: self.client.log_batch(
+                run_id, params=[Param(k, v) for k, v in self.params.items()]
+            ),
+        )
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "config.yaml"
             path.write_text(OmegaConf.to_yaml(self.cfg, resolve=True), encoding="utf-8")
@@ -219,38 +284,68 @@ class Tracker:
         assert self.scenario_run_id is not None
         now = int(time.time() * 1000)
         tags = {
-            KIND: "trial", TRIAL: str(record.trial), VALID: str(record.valid).lower(), REASON: record.invalid_reason,
-            CONFIG: self.hash, PARENT: self.scenario_run_id, "mlflow.runName": f"{self.run_name}/{record.trial:02d}",
+            KIND: "trial",
+            TRIAL: str(record.trial),
+            VALID: str(record.valid).lower(),
+            REASON: record.invalid_reason,
+            CONFIG: self.hash,
+            PARENT: self.scenario_run_id,
+            "mlflow.runName": f"{self.run_name}/{record.trial:02d}",
         }
         m = record.metrics
         values = {
-            "goal_achieved": float(m.goal_achieved), "task_completed": float(m.task_completed),
+            "goal_achieved": float(m.goal_achieved),
+            "task_completed": float(m.task_completed),
             "final_plan_correct": float(m.final_plan_correct),
-            "positive_corrections": m.positive_corrections, "possible_positive_corrections": m.possible_positive_corrections,
-            "negative_corrections": m.negative_corrections, "possible_negative_corrections": m.possible_negative_corrections,
-            "queries": len(record.queries), "generation_failures": record.generation_failures,
-            "actions_executed": record.actions_executed, "actions_failed": record.actions_failed,
-            "prompt_tokens": record.prompt_tokens, "completion_tokens": record.completion_tokens,
-            "cost_usd": record.cost_usd, "cache_hits": record.cache_hits, "wall_s": record.wall_s,
-            "model_s": record.model_s, "motion_s": record.motion_s, "render_s": record.render_s, "robot_s": record.robot_s,
+            "positive_corrections": m.positive_corrections,
+            "possible_positive_corrections": m.possible_positive_corrections,
+            "negative_corrections": m.negative_corrections,
+            "possible_negative_corrections": m.possible_negative_corrections,
+            "queries": len(record.queries),
+            "generation_failures": record.generation_failures,
+            "actions_executed": record.actions_executed,
+            "actions_failed": record.actions_failed,
+            "prompt_tokens": record.prompt_tokens,
+            "completion_tokens": record.completion_tokens,
+            "cost_usd": record.cost_usd,
+            "cache_hits": record.cache_hits,
+            "wall_s": record.wall_s,
+            "model_s": record.model_s,
+            "motion_s": record.motion_s,
+            "render_s": record.render_s,
+            "robot_s": record.robot_s,
         }
         metrics = [Metric(k, float(v), now, 0) for k, v in values.items()]
-        metrics += [Metric("violations", float(v), now, step) for step, v in enumerate(m.violations)]
+        metrics += [
+            Metric("violations", float(v), now, step) for step, v in enumerate(m.violations)
+        ]
         with self._lock:
-            run = _retrying("create trial run", lambda: self.client.create_run(
-                self.experiment_id, tags=tags, run_name=tags["mlflow.runName"]))
+            run = _retrying(
+                "create trial run",
+                lambda: self.client.create_run(
+                    self.experiment_id, tags=tags, run_name=tags["mlflow.runName"]
+                ),
+            )
             run_id = run.info.run_id
             try:
-                _retrying("log trial", lambda: self.client.log_batch(
-                    run_id, metrics=metrics, params=[Param(k, v) for k, v in self.params.items()],
-                    tags=[RunTag(k, v) for k, v in tags.items()]))
+                _retrying(
+                    "log trial",
+                    lambda: self.client.log_batch(
+                        run_id,
+                        metrics=metrics,
+                        params=[Param(k, v) for k, v in self.params.items()],
+                        tags=[RunTag(k, v) for k, v in tags.items()],
+                    ),
+                )
                 with tempfile.TemporaryDirectory() as tmp:
                     (Path(tmp) / "trial.json").write_text(record.to_json(), encoding="utf-8")
-                    if store_images:
-                        for name, png in images.items():
+                    for name, png in images.items():
+                        if store_images or name == "motion.gif":
                             (Path(tmp) / name).write_bytes(png)
                     _retrying("log trial artifacts", lambda: self.client.log_artifacts(run_id, tmp))
-                _retrying("finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED"))
+                _retrying(
+                    "finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED")
+                )
             except BaseException:
                 _retrying("fail trial run", lambda: self.client.set_terminated(run_id, "FAILED"))
                 raise
@@ -259,14 +354,24 @@ class Tracker:
     def finish_scenario(self, metrics: ScenarioMetrics) -> None:
         from mlflow.entities import Metric
 
-        assert self.scenario_run_id is not None
+        run_id = self.scenario_run_id
+        assert run_id is not None
         now = int(time.time() * 1000)
         values = {k: v for k, v in metrics.as_dict().items() if v is not None}
         with self._lock:
-            _retrying("log scenario metrics", lambda: self.client.log_batch(
-                self.scenario_run_id, metrics=[Metric(k, float(v), now, 0) for k, v in values.items()]))
-            _retrying("finish scenario run", lambda: self.client.set_terminated(self.scenario_run_id, "FINISHED"))
+            _retrying(
+                "log scenario metrics",
+                lambda: self.client.log_batch(
+                    run_id,
+                    metrics=[Metric(k, float(v), now, 0) for k, v in values.items()],
+                ),
+            )
+            _retrying(
+                "finish scenario run",
+                lambda: self.client.set_terminated(run_id, "FINISHED"),
+            )
 
     def fail_scenario(self) -> None:
-        if self.scenario_run_id is not None:
-            _retrying("fail scenario run", lambda: self.client.set_terminated(self.scenario_run_id, "FAILED"))
+        run_id = self.scenario_run_id
+        if run_id is not None:
+            _retrying("fail scenario run", lambda: self.client.set_terminated(run_id, "FAILED"))

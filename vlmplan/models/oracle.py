@@ -49,7 +49,9 @@ class OracleModel:
         with self._lock:
             self._plans[key] = tuple(found.actions)
             for state, events, next_index in found.checkpoints:
-                self._plans.setdefault(_state_key(ctx.task.id, state, events), tuple(found.actions[next_index:]))
+                self._plans.setdefault(
+                    _state_key(ctx.task.id, state, events), tuple(found.actions[next_index:])
+                )
         reasoning = "Oracle: an order that satisfies every rule, with placements checked by the motion planner."
         if found.note:
             reasoning += " " + found.note

@@ -76,6 +76,8 @@ class _Grip:
 @dataclass
 class _Plan:
     segments: list[Segment] = field(default_factory=list)
+    # For animations: each segment with what the hand held and how open the fingers were.
+    moves: list[tuple[Segment, _Grip | None, np.ndarray]] = field(default_factory=list)
 
     @property
     def duration(self) -> float:
@@ -125,6 +127,8 @@ class MotionExecutor:
         self.timer = timer or SegmentTimer()
         self.world = CollisionWorld(scene)
         self.grip: _Grip | None = None
+        self.film_fps = 0.0  # > 0: keep each executed action's motion as frames
+        self.last_frames: list[np.ndarray] = []
         m = scene.model
         self._joint_ids = [
             m.joint(n).id
@@ -251,6 +255,7 @@ class MotionExecutor:
                 self.scene.set_arm(q0)
                 self.scene.set_fingers(MAX_HALF_OPENING)
                 continue
+            self._film(plan)
             return f"picked {obj}", plan.duration + GRIPPER_ACTUATION_S
         assert last is not None
         raise last
@@ -449,6 +454,7 @@ class MotionExecutor:
                 last = why
                 self._restore_hold(q0, grip)
                 continue
+            self._film(plan)
             return f"placed {obj} at ({_fmt(x)}, {_fmt(y)})", plan.duration + GRIPPER_ACTUATION_S
         assert last is not None
         raise last
@@ -591,6 +597,28 @@ class MotionExecutor:
             ):
                 raise Rejected(f"placing {obj} at ({_fmt(x)}, {_fmt(y)}) would push {name}")
 
+    # -- animation ---------------------------------------------------------------------------
+    def _film(self, plan: _Plan) -> None:
+        """With ``film_fps`` set, keep the executed motion as full configurations sampled every
+        1/fps seconds of robot time (``last_frames``), for an animation of the trial."""
+        self.last_frames = []
+        if not self.film_fps:
+            return
+        scene = self.scene
+        final = scene.data.qpos.copy()
+        for segment, grip, fingers in plan.moves:
+            for t in np.arange(0.0, segment.duration, 1.0 / self.film_fps):
+                scene.set_arm(segment.at(float(t))[0])
+                scene.data.qpos[scene.finger_qadr] = fingers
+                if grip is not None:
+                    mujoco.mj_kinematics(scene.model, scene.data)
+                    self._set_object_matrix(grip.obj, self._tcp_pose() @ grip.tcp_to_obj)
+                self.last_frames.append(scene.data.qpos.copy())
+        scene.data.qpos[:] = final
+        scene.data.qvel[:] = 0.0
+        mujoco.mj_forward(scene.model, scene.data)
+        self.last_frames.append(final)
+
     # -- sweeping a segment ----------------------------------------------------------------------
     def _sweep(
         self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str
@@ -600,6 +628,13 @@ class MotionExecutor:
         segment = self.timer.path(path)
         plan.segments.append(segment)
         scene = self.scene
+        plan.moves.append(
+            (
+                segment,
+                self.grip if held is not None else None,
+                scene.data.qpos[scene.finger_qadr].copy(),
+            )
+        )
         self.world.check_mode(held)
         try:
             for qa, qb in zip(path[:-1], path[1:], strict=False):

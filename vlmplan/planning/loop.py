@@ -59,6 +59,7 @@ class _Trace:
     iterations: list[list[bool]] = field(default_factory=list)
     images: dict[str, bytes] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    frames: list = field(default_factory=list)
     generation_failures: int = 0
     model_s: float = 0.0
     render_s: float = 0.0
@@ -75,6 +76,7 @@ class TrialRunner:
         width: int = 640,
         height: int = 480,
         max_plan_actions: int = 200,
+        video_fps: float = 0.0,
     ) -> None:
         self.task = task
         self.model = model
@@ -82,6 +84,8 @@ class TrialRunner:
         self.scene = Scene(task)
         self.executor = MotionExecutor(self.scene)
         self.max_plan_actions = max_plan_actions
+        self.video_fps = video_fps
+        self.executor.film_fps = video_fps
         self._size = (width, height)
         self._renderer: SceneRenderer | None = None
 
@@ -121,6 +125,8 @@ class TrialRunner:
                 replan = False
                 for since_plan, action in enumerate(plan, start=1):
                     outcome = self.executor.execute(action.name, action.objects, action.params)
+                    if outcome.success and self.video_fps:
+                        self._film(trace)
                     trace.actions.append(
                         ActionRecord(
                             len(trace.queries) - 1,
@@ -209,7 +215,25 @@ class TrialRunner:
             robot_s=sum(a.robot_s for a in trace.actions),
             notes=tuple(trace.notes),
         )
+        if trace.frames:
+            trace.images["motion.gif"] = _gif(trace.frames, self.video_fps)
         return record, trace.images
+
+    def _film(self, trace: _Trace) -> None:
+        """Render the front view of the last action's frames (for ``record.video``)."""
+        scene = self.scene
+        final = scene.data.qpos.copy()
+        for qpos in self.executor.last_frames:
+            scene.data.qpos[:] = qpos
+            self._mj_forward()
+            trace.frames.append(self.renderer.render(scene.data, "front").copy())
+        scene.data.qpos[:] = final
+        self._mj_forward()
+
+    def _mj_forward(self) -> None:
+        import mujoco
+
+        mujoco.mj_forward(self.scene.model, self.scene.data)
 
     def _goal_achieved(self) -> bool:
         scene = self.scene
@@ -317,6 +341,22 @@ class TrialRunner:
             )
         )
         return plan
+
+
+def _gif(frames: list, fps: float) -> bytes:
+    """An animated GIF of the frames at ``fps`` frames per second (Pillow, no extra codec)."""
+    import io
+
+    from PIL import Image
+
+    images = [
+        Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=128) for f in frames
+    ]
+    buf = io.BytesIO()
+    images[0].save(
+        buf, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
+    )
+    return buf.getvalue()
 
 
 class _Invalid(Exception):
