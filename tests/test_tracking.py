@@ -303,3 +303,39 @@ def test_video_of_the_executed_motion_is_stored_with_the_trial(tmp_path):
     assert (
         plain.returncode == 0 and not (tmp_path / "plain" / "trials" / "00" / "motion.gif").exists()
     )
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher_runs_the_jobs(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    result = vlmplan(
+        tmp_path,
+        "-m",
+        "env=cube_easy,ycb_easy",
+        "planner=ol",
+        "model=oracle",
+        "trials=1",
+        "hydra/launcher=submitit_local",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, all_runs = runs(uri)
+    assert len(by_kind(all_runs, "scenario")) == 2 and len(by_kind(all_runs, "trial")) == 2
+    assert all(r.info.status == "FINISHED" for r in all_runs)
+
+
+def test_slurm_launcher_config_composes():
+    from hydra import compose, initialize_config_dir
+
+    from tests.conftest import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(
+            config_name="config",
+            overrides=["hydra/launcher=slurm", "hydra.launcher.partition=short"],
+            return_hydra_config=True,
+        )
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "short"
+    assert launcher.cpus_per_task == 2 and launcher.timeout_min == 240
