@@ -42,8 +42,8 @@ test-fast: install
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 lint: install
-	$(VENV)/bin/ruff check vlmplan analysis tests bench
-	$(VENV)/bin/ruff format --check vlmplan analysis tests bench
+	$(VENV)/bin/ruff check vlmplan tests bench
+	$(VENV)/bin/ruff format --check vlmplan tests bench
 	$(VENV)/bin/mypy vlmplan
 
 local: install
