@@ -5,10 +5,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 PYTEST_ARGS ?=
 
-.PHONY: help install sysdeps demo test test-fast lint local clean
+.PHONY: help install sysdeps demo test test-fast lint bench local clean
 
 help:
-	@echo "make demo | test | test-fast | lint | local | clean"
+	@echo "make demo | test | test-fast | lint | bench | local | clean"
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
@@ -45,6 +45,9 @@ lint: install
 	$(VENV)/bin/ruff check vlmplan tests bench
 	$(VENV)/bin/ruff format --check vlmplan tests bench
 	$(VENV)/bin/mypy vlmplan
+
+bench: install
+	$(PY) bench/run.py --json
 
 local: install
 	$(PY) -m pip install --quiet -e '.[local]'

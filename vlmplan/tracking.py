@@ -16,7 +16,6 @@ import json
 import logging
 import os
 import random
-import subprocess
 import tempfile
 import threading
 import time
@@ -28,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import vlmplan
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome
+from vlmplan.provenance import git_commit
 from vlmplan.records import TrialMetrics, TrialRecord
 
 log = logging.getLogger(__name__)
@@ -65,20 +65,6 @@ def config_hash(cfg: DictConfig) -> str:
         model.pop(key, None)
     data["model"] = model
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def _retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:

@@ -10,9 +10,12 @@ import threading
 import time
 from typing import Any
 
+import vlmplan
 from vlmplan.models.base import Query, Reply
+from vlmplan.models.cache import ResponseCache
 from vlmplan.models.oracle_search import OracleSearch
 from vlmplan.parsing import Action, render_plan
+from vlmplan.provenance import code_version
 
 
 class OracleModel:
@@ -24,12 +27,20 @@ class OracleModel:
     def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
         self.id = options.get("id", "oracle")
         self.options = options
+        # Plans persist in the response cache, shared by a sweep's processes: the six planners
+        # of a scenario start from the same states, and a plan is a function of the state and of
+        # this code (hence the commit in the key).
+        self._disk = ResponseCache(cache_dir) if cache_dir else None
+        self._code = code_version() + "/" + vlmplan.__version__
         self._local = threading.local()  # each trial thread plans on its own scratch scene
         self._plans: dict[bytes, tuple[Action, ...]] = {}
         self._lock = threading.Lock()
 
     def check_ready(self) -> None:
         return None
+
+    def _disk_key(self, key: bytes) -> str:
+        return "oracle/" + self._code + "/" + key.hex()
 
     def describe(self) -> dict[str, str]:
         return {"model_string": f"vlmplan/{self.id}", "endpoint": "local (scripted)"}
@@ -39,6 +50,10 @@ class OracleModel:
         key = _state_key(ctx.task.id, ctx.executor.scene.state_bytes(), ctx.executed)
         with self._lock:
             known = self._plans.get(key)
+        if known is None and self._disk is not None:
+            stored = self._disk.get(self._disk_key(key))
+            if stored is not None:
+                known = tuple(_action(a) for a in stored["plan"])
         if known is not None:  # a state the oracle has planned from or through already
             return list(known), "the rest of a plan already found from this state"
         searches = self._local.__dict__.setdefault("searches", {})
@@ -61,6 +76,14 @@ class OracleModel:
         start = time.perf_counter()
         actions, reasoning = self.plan(query)
         return Reply(render_plan(actions, reasoning), latency_s=time.perf_counter() - start)
+
+
+def _action(text: str) -> Action:
+    import json
+
+    from vlmplan.parsing import parse_plan
+
+    return parse_plan(json.dumps({"Full Plan": [text]}))[0]
 
 
 def _state_key(task_id: str, state: bytes, events) -> bytes:
