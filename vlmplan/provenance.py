@@ -31,8 +31,12 @@ def code_version() -> str:
 
     commit = git_commit()
     try:
-        diff = subprocess.run(["git", "diff", "HEAD"], capture_output=True, timeout=10,
-                              cwd=Path(__file__).resolve().parent).stdout
+        diff = subprocess.run(
+            ["git", "diff", "HEAD"],
+            capture_output=True,
+            timeout=10,
+            cwd=Path(__file__).resolve().parent,
+        ).stdout
     except (OSError, subprocess.SubprocessError):
         diff = b""
     return commit + ("+" + hashlib.sha256(diff).hexdigest()[:12] if diff else "")

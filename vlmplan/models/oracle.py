@@ -67,6 +67,13 @@ class OracleModel:
                 self._plans.setdefault(
                     _state_key(ctx.task.id, state, events), tuple(found.actions[next_index:])
                 )
+        if self._disk is not None and found.complete:
+            self._disk.put(self._disk_key(key), "oracle", {"plan": [str(a) for a in found.actions]})
+            for state, events, next_index in found.checkpoints:
+                rest = [str(a) for a in found.actions[next_index:]]
+                self._disk.put(
+                    self._disk_key(_state_key(ctx.task.id, state, events)), "oracle", {"plan": rest}
+                )
         reasoning = "Oracle: an order that satisfies every rule, with placements checked by the motion planner."
         if found.note:
             reasoning += " " + found.note
