@@ -120,41 +120,32 @@ def mlflow_rate(tmp: Path, records: int) -> float:
 
 
 def latency_speedup(trials: int, delay: float) -> dict[str, float]:
+    """Trials of an API model that answers after ``delay`` seconds, one at a time and all at
+    once. The server answers each trial's query with the oracle's plan for that trial."""
     from tests.conftest import compose_config
     from tests.fakeserver import FakeServer, completion
+    from vlmplan.models.llm import import_litellm
     from vlmplan.models.oracle import OracleModel
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
     from vlmplan.run import run_scenario
     from vlmplan.tasks import get_task
 
     task = get_task("cube_easy")
-    plans = {}
-    oracle = OracleModel({"id": "oracle"})
-    ol = PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
-    runner = TrialRunner(task, oracle, ol)
+    runner = TrialRunner(
+        task,
+        OracleModel({"id": "oracle"}),
+        PlannerSpec.resolve("ol", "open_loop", "full", False, task.k),
+    )
+    answers = {}  # the state text of each initial condition -> the plan to answer with
     for i in range(trials):
-        plans[i] = runner.run(i)[0].queries[0].response
+        record = runner.run(i)[0]
+        answers[record.queries[0].state] = record.queries[0].response
 
     def respond(body, n):
-        text = body["messages"][0]["content"]
-        text = text if isinstance(text, str) else text[0]["text"]
-        index = next(i for i in range(trials) if _state_of(i) in text)
-        return 200, completion(plans[index]), delay
-
-    states = {}
-
-    def _state_of(i):
-        if i not in states:
-            from vlmplan.tasks.sampling import initial_condition
-            from vlmplan.tasks.scene import Scene
-            from vlmplan.tasks.state_text import state_text
-
-            scene = Scene(task)
-            scene.reset(initial_condition(task, i).as_dict())
-            states[i] = state_text(scene)
-        return states[i]
-
-    from vlmplan.models.llm import import_litellm
+        content = body["messages"][0]["content"]
+        text = content if isinstance(content, str) else content[0]["text"]
+        plan = next(response for state, response in answers.items() if state in text)
+        return 200, completion(plan), delay
 
     import_litellm()  # once per process (about 3 s), not part of either timing
     out = {}

@@ -63,7 +63,6 @@ class CollisionWorld:
                 [object_of.get(b) == obj.name for b in body_names]
             )
         self.collidable = collidable
-        self.finger_ids = np.flatnonzero(self.finger_geoms)
 
     def check_mode(self, held: str | None) -> None:
         """Movers: contype 0, conaffinity 1; obstacles: contype 1, conaffinity 0."""
