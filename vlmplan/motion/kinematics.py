@@ -114,7 +114,6 @@ class PandaKinematics:
         eye = (damping**2) * torch.eye(6, dtype=torch.float64)
         history: list = []
         pos_err = rot_err = done = None
-        self.last_iterations = 0
         for it in range(max_iter):
             jac, pose = self.chain.jacobian(q, ret_eef_pose=True)
             e_pos = t_pos - pose[:, :3, 3]
@@ -128,7 +127,6 @@ class PandaKinematics:
             stalled = torch.zeros_like(done)
             if it >= 16:
                 stalled = score > 0.9 * history[-8]
-            self.last_iterations = it + 1
             if bool((done | stalled).all()):
                 break
             err = torch.cat([e_pos, e_rot], dim=1).unsqueeze(2)

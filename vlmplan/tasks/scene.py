@@ -177,8 +177,6 @@ class Scene:
             for o in task.objects
         }
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
-        self.eef_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
-        self.finger_range = m.jnt_range[[jid(n) for n in FINGER_JOINTS]].copy()
 
     # -- state -------------------------------------------------------------------------------
     def reset(self, object_poses: dict[str, tuple[float, float, float, float]]) -> None:
