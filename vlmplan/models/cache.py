@@ -7,12 +7,21 @@ This is what makes every closed-loop planner start from open loop's very respons
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import logging
+import random
 import sqlite3
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+BUSY_TIMEOUT_S = 60.0
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS responses (
@@ -35,27 +44,54 @@ class ResponseCache:
     def __init__(self, directory: str | Path) -> None:
         self.path = Path(directory) / "responses.sqlite"
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self._connect() as db:
-            db.execute("PRAGMA journal_mode=WAL")
-            db.execute(SCHEMA)
+        # Switching a new database to WAL takes an exclusive lock that SQLite's busy handler
+        # does not wait for: processes starting together create it one at a time.
+        with open(str(self.path) + ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                self._run(lambda db: (db.execute("PRAGMA journal_mode=WAL"), db.execute(SCHEMA)))
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
-    def _connect(self) -> sqlite3.Connection:
+    @contextlib.contextmanager
+    def _connect(self) -> Iterator[sqlite3.Connection]:
         # A generous busy timeout: many workers may write at once; WAL lets readers continue.
-        return sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
+        db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+        try:
+            yield db
+        finally:
+            db.close()
+
+    def _run(self, operation: Callable[[sqlite3.Connection], T]) -> T:
+        """Run on a fresh connection; a lock that outlasts the busy timeout is retried too."""
+        deadline = time.monotonic() + 4 * BUSY_TIMEOUT_S
+        while True:
+            try:
+                with self._connect() as db:
+                    return operation(db)
+            except sqlite3.OperationalError as err:
+                if "locked" not in str(err) and "busy" not in str(err):
+                    raise
+                if time.monotonic() > deadline:
+                    raise
+                log.debug("response cache busy (%s); retrying", err)
+                time.sleep(random.uniform(0.05, 0.5))
 
     def get(self, key: str) -> dict[str, Any] | None:
-        with self._connect() as db:
-            row = db.execute("SELECT response FROM responses WHERE key = ?", (key,)).fetchone()
+        row = self._run(
+            lambda db: db.execute("SELECT response FROM responses WHERE key = ?", (key,)).fetchone()
+        )
         return json.loads(row[0]) if row else None
 
     def put(self, key: str, model: str, response: dict[str, Any]) -> None:
         """First writer wins: two workers that raced on one request keep one answer."""
-        with self._connect() as db:
-            db.execute(
+        values = (key, model, json.dumps(response), time.time())
+        self._run(
+            lambda db: db.execute(
                 "INSERT OR IGNORE INTO responses (key, model, response, created) VALUES (?, ?, ?, ?)",
-                (key, model, json.dumps(response), time.time()),
+                values,
             )
+        )
 
     def __len__(self) -> int:
-        with self._connect() as db:
-            return int(db.execute("SELECT COUNT(*) FROM responses").fetchone()[0])
+        return int(self._run(lambda db: db.execute("SELECT COUNT(*) FROM responses").fetchone()[0]))
