@@ -112,6 +112,40 @@ def _store_init_lock(uri: str):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+def search_all_runs(client: Any, experiment_id: str, filter_string: str) -> list:
+    """Every active run of the experiment that matches, page by page, retried on a busy store."""
+    from mlflow.entities import ViewType
+
+    runs: list = []
+    token: str | None = None
+    while True:
+        page = _retrying(
+            "search runs",
+            functools.partial(
+                client.search_runs,
+                [experiment_id],
+                filter_string,
+                ViewType.ACTIVE_ONLY,
+                1000,
+                page_token=token,
+            ),
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
+    """A client of the store and the experiment's id (None if there is none), for readers."""
+    from mlflow.tracking import MlflowClient
+
+    with _store_init_lock(uri):  # never read a store that another process is creating
+        client = MlflowClient(tracking_uri=uri)
+        experiment = _retrying("get experiment", lambda: client.get_experiment_by_name(name))
+    return client, experiment.experiment_id if experiment is not None else None
+
+
 class Tracker:
     """The MLflow side of one job: its scenario run and its trial runs."""
 
@@ -159,26 +193,7 @@ class Tracker:
 
     # -- resume --------------------------------------------------------------------------------
     def _search(self, filter_string: str) -> list:
-        from mlflow.entities import ViewType
-
-        runs: list = []
-        token: str | None = None
-        while True:
-            page = _retrying(
-                "search runs",
-                functools.partial(
-                    self.client.search_runs,
-                    [self.experiment_id],
-                    filter_string,
-                    ViewType.ACTIVE_ONLY,
-                    1000,
-                    page_token=token,
-                ),
-            )
-            runs.extend(page)
-            token = page.token
-            if not token:
-                return runs
+        return search_all_runs(self.client, self.experiment_id, filter_string)
 
     def finished_trials(self) -> dict[int, Any]:
         """Trial index -> finished trial run, for this config."""

@@ -1,0 +1,63 @@
+"""``python -m analysis summary | report | observations`` (``interfaces.md``, "Analysis")."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from analysis import summary as summary_mod
+from analysis.summary import SummaryError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    s = commands.add_parser("summary", help="MLflow -> one row per scenario and planner (CSV)")
+    s.add_argument("--tracking-uri", help="default: MLFLOW_TRACKING_URI, else ./mlflow.db")
+    s.add_argument("--experiment", default="vlmplan")
+    s.add_argument("--out", required=True, type=Path, help="the summary CSV to write")
+
+    r = commands.add_parser("report", help="tables, figures and observations from a summary")
+    r.add_argument("--summary", required=True, type=Path)
+    r.add_argument("--out", required=True, type=Path, help="directory for the report")
+    r.add_argument("--holm", action="store_true", help="Holm-correct across scenarios")
+
+    o = commands.add_parser("observations", help="the study's comparisons from a summary")
+    o.add_argument("--summary", required=True, type=Path)
+    o.add_argument("--json", action="store_true", help="a JSON list (default: Markdown)")
+    o.add_argument("--holm", action="store_true", help="Holm-correct across scenarios")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.command == "summary":
+            table = summary_mod.from_mlflow(args.tracking_uri, args.experiment)
+            summary_mod.write(table, args.out)
+            print(
+                f"{args.out}: {len(table)} rows ({table[['env', 'model']].drop_duplicates().shape[0]} scenarios)"
+            )
+        elif args.command == "report":
+            from analysis.report import write_report
+
+            written = write_report(summary_mod.read(args.summary), args.out, args.holm)
+            print(f"{args.out}: {len(written)} files")
+        else:
+            from analysis.observations import markdown, observations
+            from analysis.report import to_json
+
+            found = observations(summary_mod.read(args.summary), args.holm)
+            sys.stdout.write(to_json(found) if args.json else markdown(found))
+    except SummaryError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

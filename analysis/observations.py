@@ -1,0 +1,337 @@
+"""The study's three questions as comparisons over scenarios (``protocol.md``, "Experiments and
+statistics"), and the sentences that state them.
+
+1. ``cl_vs_ol``: CL-F (A) against OL (B) on GAR, TCR, CFP.
+2. ``horizon``: CL-S against CL-H and CL-F; in how many scenarios CL-S is best, and in how many
+   significantly better than both, on all five metrics.
+3. ``warm_start``: CL-S against CL-S-NWS and CL-H against CL-H-NWS, pooled; all five metrics.
+
+Within a scenario a planner's metric is a proportion: successes of valid trials for GAR, TCR and
+CFP, corrections of possible corrections for PCR and NCR. For NCR lower is better.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import pandas as pd
+
+from analysis.stats import ALPHA, Proportion, ZTest, holm, two_proportion_ztest
+from analysis.summary import RATES
+
+TRIAL_RATES = ("GAR", "TCR", "CFP")
+CORRECTION_COUNTS = {"PCR": ("pos", "pos_possible"), "NCR": ("neg", "neg_possible")}
+LOWER_IS_BETTER = frozenset({"NCR"})
+
+CL_VS_OL = (("CL-F", "OL"),)
+HORIZON = ("CL-S", "CL-H", "CL-F")
+WARM_START = (("CL-S", "CL-S-NWS"), ("CL-H", "CL-H-NWS"))
+NOTE_NO_COUNTS = (
+    "PCR and NCR tested on n_valid (counts = round(rate x n_valid)): "
+    "the summary has no correction counts for {rows} of the rows compared"
+)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One planner's metric in one scenario."""
+
+    proportion: Proportion | None  # None: undefined (no valid trial, nothing possible)
+    on_n_valid: bool = False  # PCR/NCR recovered from the rate and n_valid
+
+
+def cell(row: pd.Series, metric: str) -> Cell:
+    n_valid = int(row["n_valid"])
+    rate = row[metric]
+    if metric in CORRECTION_COUNTS:
+        num, den = CORRECTION_COUNTS[metric]
+        if den in row.index and not _missing(row[den]):
+            possible = int(row[den])
+            return Cell(Proportion(int(row[num]), possible) if possible else None)
+        if _missing(rate) or n_valid == 0:
+            return Cell(None, on_n_valid=True)
+        return Cell(Proportion.from_rate(float(rate), n_valid), on_n_valid=True)
+    if _missing(rate) or n_valid == 0:
+        return Cell(None)
+    return Cell(Proportion.from_rate(float(rate), n_valid))
+
+
+def _missing(value: Any) -> bool:
+    return value is None or (isinstance(value, float) and math.isnan(value))
+
+
+def compare(a: Proportion, b: Proportion, metric: str) -> int:
+    """+1 if a is better, -1 if b is, 0 for equal rates (exact, on the counts)."""
+    diff = a.successes * b.nobs - b.successes * a.nobs
+    sign = (diff > 0) - (diff < 0)
+    return -sign if metric in LOWER_IS_BETTER else sign
+
+
+def improvement_pts(a: Proportion, b: Proportion, metric: str) -> float:
+    """How far a is ahead of b, in percentage points (positive when a is better)."""
+    assert a.rate is not None and b.rate is not None
+    diff = 100.0 * (a.rate - b.rate)
+    return -diff if metric in LOWER_IS_BETTER else diff
+
+
+@dataclass(frozen=True)
+class PairTest:
+    env: str
+    model: str
+    a: str
+    b: str
+    metric: str
+    a_cell: Cell
+    b_cell: Cell
+    test: ZTest
+    p_adjusted: float | None = None
+
+    @property
+    def defined(self) -> bool:
+        return self.a_cell.proportion is not None and self.b_cell.proportion is not None
+
+    @property
+    def p_used(self) -> float | None:
+        return self.p_adjusted if self.p_adjusted is not None else self.test.p_value
+
+    @property
+    def significant(self) -> bool:
+        return self.p_used is not None and self.p_used < ALPHA
+
+    @property
+    def winner(self) -> int:
+        assert self.a_cell.proportion is not None and self.b_cell.proportion is not None
+        return compare(self.a_cell.proportion, self.b_cell.proportion, self.metric)
+
+    def as_dict(self) -> dict[str, Any]:
+        def side(c: Cell) -> dict[str, Any]:
+            p = c.proportion
+            if p is None:
+                return {"rate": None, "successes": None, "nobs": None}
+            return {"rate": p.rate, "successes": p.successes, "nobs": p.nobs}
+
+        out: dict[str, Any] = {"env": self.env, "model": self.model, "a": self.a, "b": self.b}
+        out.update({f"a_{k}": v for k, v in side(self.a_cell).items()})
+        out.update({f"b_{k}": v for k, v in side(self.b_cell).items()})
+        out["z"] = self.test.z
+        out["p_value"] = self.test.p_value
+        if self.p_adjusted is not None:
+            out["p_holm"] = self.p_adjusted
+        if self.defined:
+            out["better"] = {1: "a", -1: "b", 0: "tie"}[self.winner]
+            out["significant"] = self.significant
+        else:
+            out["better"] = "undefined"
+            out["significant"] = False
+        return out
+
+
+def _scenarios(summary: pd.DataFrame) -> list[tuple[str, str, dict[str, pd.Series]]]:
+    """(env, model, planner label -> row), in the summary's order."""
+    out: dict[tuple[str, str], dict[str, pd.Series]] = {}
+    for _, row in summary.iterrows():
+        out.setdefault((row["env"], row["model"]), {})[row["planner"]] = row
+    return [(env, model, rows) for (env, model), rows in out.items()]
+
+
+def pair_tests(
+    summary: pd.DataFrame, pairs: Sequence[tuple[str, str]], metric: str, use_holm: bool
+) -> list[PairTest]:
+    """One test per scenario and pair whose planners both appear in the summary."""
+    tests = []
+    for env, model, rows in _scenarios(summary):
+        for a, b in pairs:
+            if a in rows and b in rows:
+                ca, cb = cell(rows[a], metric), cell(rows[b], metric)
+                if ca.proportion is not None and cb.proportion is not None:
+                    test = two_proportion_ztest(ca.proportion, cb.proportion)
+                else:
+                    test = ZTest(None, None)
+                tests.append(PairTest(env, model, a, b, metric, ca, cb, test))
+    if use_holm:
+        adjusted = holm([t.test.p_value for t in tests])
+        tests = [
+            PairTest(t.env, t.model, t.a, t.b, t.metric, t.a_cell, t.b_cell, t.test, q)
+            for t, q in zip(tests, adjusted, strict=True)
+        ]
+    return tests
+
+
+def _note(tests: Sequence[PairTest]) -> dict[str, str]:
+    rows = {
+        (t.env, t.model, label)
+        for t in tests
+        for label, c in ((t.a, t.a_cell), (t.b, t.b_cell))
+        if c.on_n_valid
+    }
+    return {"note": NOTE_NO_COUNTS.format(rows=len(rows))} if rows else {}
+
+
+def pair_observation(
+    question: str,
+    metric: str,
+    pairs: Sequence[tuple[str, str]],
+    summary: pd.DataFrame,
+    use_holm: bool = False,
+) -> dict[str, Any]:
+    tests = pair_tests(summary, pairs, metric, use_holm)
+    compared = [t for t in tests if t.defined]
+    a_wins = [t for t in compared if t.winner > 0]
+    b_wins = [t for t in compared if t.winner < 0]
+    gains = [
+        improvement_pts(t.a_cell.proportion, t.b_cell.proportion, metric)  # type: ignore[arg-type]
+        for t in a_wins
+    ]
+    return {
+        "question": question,
+        "metric": metric,
+        "a": [a for a, _ in pairs],
+        "b": [b for _, b in pairs],
+        "scenarios": len(compared),
+        "a_better": len(a_wins),
+        "a_better_significant": sum(t.significant for t in a_wins),
+        "b_better": len(b_wins),
+        "b_better_significant": sum(t.significant for t in b_wins),
+        "ties": len(compared) - len(a_wins) - len(b_wins),
+        "mean_improvement_pts": sum(gains) / len(gains) if gains else None,
+        "undefined": len(tests) - len(compared),
+        "lower_is_better": metric in LOWER_IS_BETTER,
+        "holm": use_holm,
+        **_note(tests),
+        "tests": [t.as_dict() for t in tests],
+    }
+
+
+def horizon_observation(metric: str, summary: pd.DataFrame, use_holm: bool = False) -> dict:
+    """CL-S against CL-H and CL-F: best (strictly ahead of both) and significantly best."""
+    short, others = HORIZON[0], HORIZON[1:]
+    tests = pair_tests(summary, [(short, o) for o in others], metric, use_holm)
+    by_scenario: dict[tuple[str, str], list[PairTest]] = {}
+    for t in tests:
+        by_scenario.setdefault((t.env, t.model), []).append(t)
+    compared = {
+        k: ts for k, ts in by_scenario.items() if len(ts) == 2 and all(t.defined for t in ts)
+    }
+    best = {label: 0 for label in HORIZON}
+    best_significant = ties_for_best = 0
+    gains = []
+    for ts in compared.values():
+        cells = {short: ts[0].a_cell.proportion, **{t.b: t.b_cell.proportion for t in ts}}
+        leader = [
+            label
+            for label in HORIZON
+            if all(compare(cells[label], cells[o], metric) > 0 for o in HORIZON if o != label)  # type: ignore[arg-type]
+        ]
+        if not leader:
+            ties_for_best += 1
+            continue
+        best[leader[0]] += 1
+        if leader[0] == short:
+            best_significant += all(t.significant for t in ts)
+            gains.append(
+                min(improvement_pts(t.a_cell.proportion, t.b_cell.proportion, metric) for t in ts)  # type: ignore[arg-type]
+            )
+    return {
+        "question": "horizon",
+        "metric": metric,
+        "a": [short],
+        "b": list(others),
+        "scenarios": len(compared),
+        "best": best[short],
+        "best_significant": best_significant,
+        "best_by_planner": best,
+        "ties_for_best": ties_for_best,
+        "mean_improvement_pts": sum(gains) / len(gains) if gains else None,
+        "undefined": len(by_scenario) - len(compared),
+        "lower_is_better": metric in LOWER_IS_BETTER,
+        "holm": use_holm,
+        **_note(tests),
+        "tests": [t.as_dict() for t in tests],
+    }
+
+
+def observations(summary: pd.DataFrame, use_holm: bool = False) -> list[dict[str, Any]]:
+    """Every comparison of the study, one object per question and metric."""
+    out = [pair_observation("cl_vs_ol", m, CL_VS_OL, summary, use_holm) for m in TRIAL_RATES]
+    out += [horizon_observation(m, summary, use_holm) for m in RATES]
+    out += [pair_observation("warm_start", m, WARM_START, summary, use_holm) for m in RATES]
+    return out
+
+
+# -- sentences -----------------------------------------------------------------------------------
+def _pts(value: float | None) -> str:
+    return "–" if value is None else f"{value:+.1f} points"
+
+
+def _of(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+PAIR_WORDS = {
+    "cl_vs_ol": ("closed vs open loop", "CL-F is", "OL is", "scenario"),
+    "warm_start": (
+        "warm start",
+        "Warm-started CL-S and CL-H are",
+        "their no-warm-start variants are",
+        "comparison",
+    ),
+}
+
+
+def sentence(obs: dict[str, Any]) -> str:
+    """One observation in the study's style."""
+    metric = obs["metric"] + (" (lower is better)" if obs["lower_is_better"] else "")
+    n = obs["scenarios"]
+    if obs["question"] == "horizon":
+        others = obs["best_by_planner"]
+        text = (
+            f"**{metric}, control horizon.** CL-S is the best of CL-S, CL-H and CL-F in "
+            f"{obs['best']} of {_of(n, 'scenario')}, significantly better than both in "
+            f"{obs['best_significant']}"
+        )
+        if obs["best"]:
+            text += f" (ahead of the runner-up by {_pts(obs['mean_improvement_pts'])} on average)"
+        text += f"; CL-H is best in {others['CL-H']}, CL-F in {others['CL-F']}"
+        text += f"; {_of(obs['ties_for_best'], 'tie')} for best."
+    else:
+        head, a, b, unit = PAIR_WORDS[obs["question"]]
+        text = (
+            f"**{metric}, {head}.** {a} better in {obs['a_better']} of {_of(n, unit)} "
+            f"({obs['a_better_significant']} significantly)"
+        )
+        if obs["a_better"]:
+            text += f", by {_pts(obs['mean_improvement_pts'])} on average where better"
+        text += (
+            f"; {b} better in {obs['b_better']} ({obs['b_better_significant']} significantly); "
+            f"{_of(obs['ties'], 'tie')}."
+        )
+    if obs["undefined"]:
+        text += f" Left out: {obs['undefined']} where the rate is undefined."
+    if obs.get("note"):
+        text += f" Note: {obs['note']}."
+    if obs["holm"]:
+        text += " Significance after Holm's correction across the scenarios."
+    return text
+
+
+def markdown(observations_: Sequence[dict[str, Any]]) -> str:
+    titles = {
+        "cl_vs_ol": "Closed loop (CL-F) against open loop (OL)",
+        "horizon": "Control horizon: CL-S against CL-H and CL-F",
+        "warm_start": "Warm start against no warm start (CL-S, CL-H pooled)",
+    }
+    lines = ["# Observations", ""]
+    lines.append(
+        f"Two-sided two-proportion z-tests at {ALPHA} per scenario; "
+        "counts are trials for GAR, TCR and CFP and corrections for PCR and NCR."
+    )
+    question = None
+    for obs in observations_:
+        if obs["question"] != question:
+            question = obs["question"]
+            lines += ["", f"## {titles[question]}", ""]
+        lines.append(f"- {sentence(obs)}")
+    return "\n".join(lines) + "\n"

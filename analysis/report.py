@@ -1,0 +1,33 @@
+"""``report``: every table, figure and observation of the study from one summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from analysis.figures import write_figures
+from analysis.observations import markdown, observations
+from analysis.tables import write_tables
+
+
+def to_json(found: list[dict]) -> str:
+    return json.dumps(found, indent=2, allow_nan=False) + "\n"
+
+
+def write_report(summary: pd.DataFrame, out: Path, use_holm: bool = False) -> list[Path]:
+    """Tables per environment (.tex, .md, .csv), three figures and observations.json/.md."""
+    from vlmplan.records import write_atomic
+
+    out = Path(out)
+    written = write_tables(summary, out)
+    written += write_figures(summary, out)
+    found = observations(summary, use_holm)
+    for name, text in (
+        ("observations.json", to_json(found)),
+        ("observations.md", markdown(found)),
+    ):
+        write_atomic(out / name, text)
+        written.append(out / name)
+    return written

@@ -1,0 +1,102 @@
+"""Which atomic rules each model breaks, from the ``trial.json`` of every trial run.
+
+Two views per rule, over valid trials: how many of the parsed plans violate it (each planning
+iteration judges the executed prefix followed by the new plan), and in how many trials the last
+parsed plan still violates it.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from analysis.summary import default_tracking_uri, planner_label, store_exists
+
+
+def trial_records(
+    tracking_uri: str | None = None,
+    experiment: str = "vlmplan",
+    scenario_runs: Iterable[str] | None = None,
+) -> Iterator[dict[str, Any]]:
+    """The trial records (``trial.json`` as dicts) of the finished trial runs, optionally only
+    those under the given scenario runs (a summary's ``scenario_run`` column)."""
+    from vlmplan.tracking import KIND, PARENT, open_experiment, search_all_runs
+
+    uri = tracking_uri or default_tracking_uri()
+    if not store_exists(uri):
+        return
+    client, experiment_id = open_experiment(uri, experiment)
+    if experiment_id is None:
+        return
+    wanted = set(scenario_runs) if scenario_runs is not None else None
+    runs = search_all_runs(
+        client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in runs:
+            if wanted is not None and run.data.tags.get(PARENT) not in wanted:
+                continue
+            path = client.download_artifacts(run.info.run_id, "trial.json", tmp)
+            yield json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+def rule_violations(records: Iterable[dict[str, Any]]) -> pd.DataFrame:
+    """One row per env, model, planner and rule: plans and trials violating it."""
+    counts: dict[tuple[str, str, str, str], list[int]] = {}
+    totals: dict[tuple[str, str, str], list[int]] = {}
+    for record in records:
+        if not record["valid"]:
+            continue
+        key = (record["env"], record["model"], planner_label(record["planner"]))
+        plans = [q for q in record["queries"] if q["violations"] is not None]
+        total = totals.setdefault(key, [0, 0])
+        total[0] += len(plans)
+        total[1] += 1
+        for q in plans:
+            for rule in q["violated_rules"]:
+                counts.setdefault((*key, rule), [0, 0])[0] += 1
+        if plans:
+            for rule in plans[-1]["violated_rules"]:
+                counts.setdefault((*key, rule), [0, 0])[1] += 1
+    rows = []
+    for (env, model, planner, rule), (in_plans, in_final) in counts.items():
+        n_plans, n_trials = totals[env, model, planner]
+        rows.append(
+            {
+                "env": env,
+                "model": model,
+                "planner": planner,
+                "rule": rule,
+                "plans_violating": in_plans,
+                "plans": n_plans,
+                "share_of_plans": in_plans / n_plans if n_plans else float("nan"),
+                "trials_final_violating": in_final,
+                "trials": n_trials,
+                "share_of_trials": in_final / n_trials,
+            }
+        )
+    columns = [
+        "env", "model", "planner", "rule", "plans_violating", "plans", "share_of_plans",
+        "trials_final_violating", "trials", "share_of_trials",
+    ]  # fmt: skip
+    frame = pd.DataFrame(rows, columns=columns)
+    return frame.sort_values(
+        ["env", "model", "planner", "plans_violating"], ascending=[True, True, True, False]
+    ).reset_index(drop=True)
+
+
+def most_broken(violations: pd.DataFrame, top: int = 5) -> pd.DataFrame:
+    """Per model, the rules broken most often across all its plans (every env and planner)."""
+    if violations.empty:
+        return violations
+    grouped = violations.groupby(["model", "env", "rule"], as_index=False)[
+        ["plans_violating", "plans"]
+    ].sum()
+    grouped["share_of_plans"] = grouped["plans_violating"] / grouped["plans"]
+    grouped = grouped.sort_values(["model", "plans_violating"], ascending=[True, False])
+    return grouped.groupby("model").head(top).reset_index(drop=True)
