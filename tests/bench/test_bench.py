@@ -45,7 +45,8 @@ def test_bench_run_prints_one_json_line(tmp_path):
         and result["startup_s"] > 0
         and result["mlflow_records_per_s"] > 0
     )
-    assert set(result["latency_speedup"]) == {"workers_1_s", "workers_4_s", "speedup"}  # --quick: 4 trials
+    # --quick: 4 trials
+    assert set(result["latency_speedup"]) == {"workers_1_s", "workers_4_s", "speedup"}
 
 
 @pytest.mark.slow
