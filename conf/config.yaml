@@ -14,6 +14,7 @@ seed: 0
 trial_workers: 1      # trials of one job run at once (for models behind an API)
 rerun: false          # true: run again trials already recorded as finished
 max_plan_actions: 200 # a longer plan is cut, with a note in the trial record
+env_file: null        # a .env file with API keys (the environment wins); keys are never recorded
 
 tracking:
   uri: null           # null: sqlite:///mlflow.db here; MLFLOW_TRACKING_URI overrides

@@ -3,7 +3,9 @@ fault-injecting responses, and a record of every request it received."""
 
 from __future__ import annotations
 
+import inspect
 import json
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -30,11 +32,17 @@ def completion(
     }
 
 
+class Truncated(bytes):
+    """A payload cut short: the headers promise all of it, half is sent, the connection closes."""
+
+
 class FakeServer:
-    """``respond(body, n)`` returns (status, payload dict or raw bytes[, delay seconds])."""
+    """``respond(body, n[, headers])`` returns (status, payload dict, raw bytes or :class:`Truncated`
+    [, delay seconds])."""
 
     def __init__(self, respond: Callable[[dict[str, Any], int], tuple]) -> None:
         self.respond = respond
+        self._takes_headers = len(inspect.signature(respond).parameters) >= 3
         self.requests: list[dict[str, Any]] = []
         self._lock = threading.Lock()
         server = self
@@ -55,7 +63,10 @@ class FakeServer:
                     server.requests.append(
                         {"path": self.path, "headers": dict(self.headers), "body": body}
                     )
-                status, payload, *rest = server.respond(body, n)
+                if server._takes_headers:
+                    status, payload, *rest = server.respond(body, n, self.headers)
+                else:
+                    status, payload, *rest = server.respond(body, n)
                 if rest and rest[0]:
                     time.sleep(rest[0])
                 data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
@@ -64,8 +75,14 @@ class FakeServer:
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
                     self.end_headers()
-                    self.wfile.write(data)
-                except (BrokenPipeError, ConnectionResetError):
+                    if isinstance(payload, Truncated):
+                        self.wfile.write(data[: len(data) // 2])
+                        self.wfile.flush()
+                        self.close_connection = True
+                        self.connection.shutdown(socket.SHUT_RDWR)
+                    else:
+                        self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError, OSError):
                     pass
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)

@@ -24,13 +24,15 @@ register_configs()
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    from vlmplan.credentials import EnvFileError, install_log_redaction
     from vlmplan.models.base import ModelConfigError
     from vlmplan.run import format_metrics, prepare_model, run_scenario
 
+    install_log_redaction()  # Hydra has set up its handlers by now
     try:
         validate(cfg)
         model = prepare_model(cfg)
-    except (ConfigError, ModelConfigError) as err:
+    except (ConfigError, ModelConfigError, EnvFileError) as err:
         log.error("bad configuration: %s", err)
         sys.exit(2)
     out_dir = Path(HydraConfig.get().runtime.output_dir)

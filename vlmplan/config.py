@@ -93,6 +93,7 @@ class Config:
     trial_workers: int = 1
     rerun: bool = False
     max_plan_actions: int = 200
+    env_file: str | None = None  # a .env file with API keys (the environment wins)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -131,6 +132,10 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"planner.horizon={horizon!r}; allowed: {', '.join(HORIZON_NAMES)} or an integer >= 1"
         )
+    if not cfg.model.timeout > 0:
+        raise ConfigError(f"model.timeout={cfg.model.timeout} must be a positive number of seconds")
+    if cfg.model.num_retries < 0:
+        raise ConfigError(f"model.num_retries={cfg.model.num_retries} must be 0 or more")
     if cfg.max_plan_actions < 1:
         raise ConfigError(f"max_plan_actions={cfg.max_plan_actions} must be at least 1")
     if cfg.render.width < 16 or cfg.render.height < 16:

@@ -38,7 +38,13 @@ def planner_spec(cfg: DictConfig, k: int) -> PlannerSpec:
 
 
 def prepare_model(cfg: DictConfig) -> PlannerModel:
-    """Build the model and check it can run: before any trial (a missing key fails here)."""
+    """Build the model and check it can run: before any trial (a missing key fails here).
+    Keys come from the environment, or from the ``.env`` file named by ``env_file``."""
+    if cfg.get("env_file"):
+        from vlmplan.credentials import load_env_file
+
+        names = load_env_file(cfg.env_file)
+        log.info("env_file: set %s", ", ".join(names) or "nothing new")
     model = build_model(cfg.model, cfg.cache.dir if cfg.cache.enabled else None)
     model.check_ready()
     return model

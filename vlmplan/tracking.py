@@ -42,7 +42,7 @@ KIND, TRIAL, VALID, REASON, CONFIG = (
 )
 PARENT = "mlflow.parentRunId"
 # Keys that do not change what a trial does, left out of the config hash.
-_NOT_IN_HASH = ("trials", "trial_workers", "rerun", "tracking", "cache", "record")
+_NOT_IN_HASH = ("trials", "trial_workers", "rerun", "tracking", "cache", "record", "env_file")
 _MODEL_NOT_IN_HASH = ("timeout", "num_retries")
 
 

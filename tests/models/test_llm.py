@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import base64
+import json
 import time
 
 import pytest
 
 from tests.conftest import compose_config
-from tests.fakeserver import FakeServer, completion
+from tests.fakeserver import FakeServer, Truncated, completion
 from vlmplan.models import build_model
 from vlmplan.models.base import ModelConfigError, ModelServiceError, Query
 from vlmplan.models.llm import LiteLLMModel
@@ -161,3 +162,40 @@ def test_a_request_never_waits_past_the_timeout(tmp_path):
         with pytest.raises(ModelServiceError):
             model.complete(Query(messages("x", None), None))
         assert time.perf_counter() - start < 4.0
+
+
+FAULTS = {
+    "429": ((429, {"error": {"message": "slow down"}}), "RateLimitError"),
+    "500": ((500, {"error": {"message": "boom"}}), "InternalServerError"),
+    "503": ((503, {"error": {"message": "overloaded"}}), "ServiceUnavailableError"),
+    "hang": ((200, completion("late"), 3.0), "Timeout"),
+    "non-JSON": ((200, b"<html>502 Bad Gateway</html>"), "Expecting value"),
+    "truncated": ((200, Truncated(json.dumps(completion("cut")).encode())), "Connection error"),
+    "no choices": ((200, {"id": "x", "object": "chat.completion", "choices": []}), "malformed"),
+}
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_each_fault_is_retried_then_named(fault, tmp_path):
+    response, name = FAULTS[fault]
+    with FakeServer(lambda body, n: response if n == 0 else (200, completion("fine"))) as server:
+        model = _model(server.url, tmp_path / "a", timeout=1.0, num_retries=1)
+        assert model.complete(Query(messages("x", None), None)).text == "fine"  # absorbed
+    with FakeServer(lambda body, n: response) as server:
+        model = _model(server.url, tmp_path / "b", timeout=1.0, num_retries=1)
+        with pytest.raises(ModelServiceError, match="gave up after 2 attempts") as err:
+            model.complete(Query(messages("x", None), None))
+    assert name in str(err.value) and len(server.requests) == 2
+
+
+def test_refusals_and_client_errors_are_not_retried(tmp_path):
+    null = completion("x")
+    null["choices"][0]["message"]["content"] = None
+    with FakeServer(lambda body, n: (200, null)) as server:
+        assert _model(server.url, tmp_path).complete(Query(messages("x", None), None)).text == ""
+    with (
+        FakeServer(lambda body, n: (401, {"error": {"message": "bad key"}})) as server,
+        pytest.raises(ModelServiceError, match="AuthenticationError"),
+    ):
+        _model(server.url, tmp_path).complete(Query(messages("x", None), None))
+    assert len(server.requests) == 1

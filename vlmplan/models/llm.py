@@ -13,6 +13,7 @@ import threading
 import time
 from typing import Any
 
+from vlmplan.credentials import redact
 from vlmplan.models.base import ModelConfigError, ModelServiceError, Query, Reply
 from vlmplan.models.cache import ResponseCache, request_key
 
@@ -102,7 +103,10 @@ class LiteLLMModel:
 
     def _call(self, request: dict[str, Any]) -> Reply:
         litellm = import_litellm()
-        retryable = _retryable_errors(litellm)
+        retryable: tuple[type[BaseException], ...] = (
+            *_retryable_errors(litellm),
+            MalformedResponse,
+        )
         kwargs: dict[str, Any] = dict(request, timeout=self.timeout, num_retries=0)
         if self.api_base:
             kwargs["api_base"] = self.api_base
@@ -115,9 +119,7 @@ class LiteLLMModel:
         for attempt in range(self.num_retries + 1):
             try:
                 response = litellm.completion(**kwargs)
-                text = response.choices[0].message.content
-                if not isinstance(text, str):
-                    text = "" if text is None else str(text)
+                text = redact(_content(response))  # a key echoed by a server is never stored
                 usage = getattr(response, "usage", None)
                 try:
                     cost = float(litellm.completion_cost(completion_response=response) or 0.0)
@@ -152,6 +154,21 @@ class LiteLLMModel:
         ) from last
 
 
+class MalformedResponse(Exception):
+    """A completion without the parts every completion has (the service's fault, retried)."""
+
+
+def _content(response: Any) -> str:
+    """The message text; empty for a null content (a refusal: the model's own answer)."""
+    try:
+        choices = response.choices
+        message = choices[0].message
+    except (AttributeError, IndexError, TypeError):
+        raise MalformedResponse("malformed response: no choices[0].message") from None
+    text = getattr(message, "content", None)
+    return text if isinstance(text, str) else ("" if text is None else str(text))
+
+
 def _retryable_errors(litellm) -> tuple[type[BaseException], ...]:
     names = (
         "RateLimitError",
@@ -166,7 +183,7 @@ def _retryable_errors(litellm) -> tuple[type[BaseException], ...]:
 
 
 def _describe(err: BaseException) -> str:
-    text = str(err).replace("\n", " ")
+    text = redact(str(err)).replace("\n", " ")
     if len(text) > 300:
         text = text[:300] + "..."
     return f"{type(err).__name__}: {text}"

@@ -7,6 +7,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+from vlmplan.credentials import redact
 from vlmplan.metrics import trial_metrics, violation_flags
 from vlmplan.models.base import ModelServiceError, PlannerModel, PlanningContext, Query
 from vlmplan.motion.executor import MotionExecutor
@@ -176,10 +177,14 @@ class TrialRunner:
                 kind = prompts.CLOSED_LOOP if planner.warm_start else prompts.CLOSED_LOOP_NWS
                 plan = self._ask(trace, index, kind, plan, outcomes)
         except ModelServiceError as err:
-            invalid_reason = f"model service failed: {err}"
+            invalid_reason = redact(f"model service failed: {err}")
             end_reason = "invalid"
         except _Invalid as err:
             invalid_reason = str(err)
+            end_reason = "invalid"
+        except Exception as err:  # a bug or a library fault is never the planner's doing
+            log.exception("trial %d: internal error", index)
+            invalid_reason = redact(f"internal error: {type(err).__name__}: {err}")[:500]
             end_reason = "invalid"
 
         goal = self._goal_achieved()
