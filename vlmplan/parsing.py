@@ -45,7 +45,7 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-_NAME = r"[A-Za-z_][A-Za-z0-9_]*"
+_NAME = r"[A-Za-z_][A-Za-z0-9_]{0,63}"  # bounded: names are echoed in feedback
 # One action: name ( [ 'obj', ... ] , { 'key': number, ... } ) with either quote style.
 _ACTION_RE = re.compile(
     r"(?P<name>"

@@ -11,7 +11,7 @@ from vlmplan.credentials import redact
 from vlmplan.metrics import trial_metrics, violation_flags
 from vlmplan.models.base import ModelServiceError, PlannerModel, PlanningContext, Query
 from vlmplan.motion.executor import MotionExecutor
-from vlmplan.parsing import Action, PlanParseError, parse_plan
+from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
 from vlmplan.planning import prompts
 from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
 from vlmplan.render import SceneRenderer
@@ -302,9 +302,8 @@ class TrialRunner:
         try:
             plan = parse_plan(reply.text)
             if len(plan) > self.max_plan_actions:
-                note = (
-                    f"plan of {len(plan)} actions cut to max_plan_actions={self.max_plan_actions}"
-                )
+                size = f"at least {len(plan)}" if len(plan) >= MAX_ACTIONS else str(len(plan))
+                note = f"plan of {size} actions cut to max_plan_actions={self.max_plan_actions}"
                 trace.notes.append(f"query {index}: {note}")
                 plan = plan[: self.max_plan_actions]
             error = None
