@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -186,6 +187,9 @@ def test_kill_mid_sweep_then_rerun_records_each_trial_once(tmp_path):
         proc.wait()
     killed_mid = len(by_kind(runs(uri)[1], "trial"))
     assert 2 <= killed_mid < 8
+    for store in (tmp_path / "mlflow.db", tmp_path / ".vlmplan_cache" / "responses.sqlite"):
+        with sqlite3.connect(store) as db:  # the kill left both stores whole
+            assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     rerun = vlmplan(tmp_path, *args)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     _, all_runs = runs(uri)
