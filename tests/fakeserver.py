@@ -40,8 +40,9 @@ class FakeServer:
     """``respond(body, n[, headers])`` returns (status, payload dict, raw bytes or :class:`Truncated`
     [, delay seconds])."""
 
-    def __init__(self, respond: Callable[[dict[str, Any], int], tuple]) -> None:
+    def __init__(self, respond: Callable[..., tuple], keep_requests: bool = True) -> None:
         self.respond = respond
+        self.keep_requests = keep_requests  # False for long runs: bodies hold base64 images
         self._takes_headers = len(inspect.signature(respond).parameters) >= 3
         self.requests: list[dict[str, Any]] = []
         self._lock = threading.Lock()
@@ -62,6 +63,8 @@ class FakeServer:
                     n = len(server.requests)
                     server.requests.append(
                         {"path": self.path, "headers": dict(self.headers), "body": body}
+                        if server.keep_requests
+                        else {}
                     )
                 if server._takes_headers:
                     status, payload, *rest = server.respond(body, n, self.headers)
