@@ -343,3 +343,53 @@ def test_slurm_launcher_config_composes():
     launcher = cfg.hydra.launcher
     assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "short"
     assert launcher.cpus_per_task == 2 and launcher.timeout_min == 240
+
+
+@pytest.mark.slow
+def test_ray_launcher_runs_the_jobs_on_a_local_ray_cluster(tmp_path):
+    pytest.importorskip("ray", reason="the Ray launcher is an extra: make ray")
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="make ray")
+    port = _free_port()
+    head = subprocess.Popen(
+        [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", f"--port={port}",
+         "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats", "--block"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.time() + 120
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert head.poll() is None and time.time() < deadline, "the Ray head did not start"
+            time.sleep(0.5)
+        uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+        result = vlmplan(
+            tmp_path, "-m", "env=cube_easy,ycb_easy", "planner=ol", "model=oracle", "trials=2",
+            "hydra/launcher=ray_cluster", f"hydra.launcher.ray.init.address=127.0.0.1:{port}",
+            f"tracking.uri={uri}", f"hydra.sweep.dir={tmp_path / 'multirun'}",
+        )  # fmt: skip
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(timeout=60)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "_run_job pid=" in result.stdout + result.stderr  # the jobs ran as Ray tasks
+    _, all_runs = runs(uri)
+    assert len(by_kind(all_runs, "scenario")) == 2 and len(by_kind(all_runs, "trial")) == 4
+    assert all(r.info.status == "FINISHED" for r in all_runs)
+
+
+def test_ray_cluster_launcher_config_composes():
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="make ray")
+    from hydra import compose, initialize_config_dir
+
+    from tests.conftest import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(
+            config_name="config", overrides=["hydra/launcher=ray_cluster"], return_hydra_config=True
+        )
+    ray_cfg = cfg.hydra.launcher.ray
+    assert cfg.hydra.launcher._target_.endswith("RayLauncher")
+    assert ray_cfg.init.object_store_memory is None and ray_cfg.remote.num_cpus == 1
