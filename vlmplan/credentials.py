@@ -1,5 +1,5 @@
-"""Credentials (API keys): read from the environment (or a ``.env`` file the user names with ``env_file=``),
-and never written anywhere.
+"""Credentials (API keys): read from the environment, or from a ``.env`` file the user names
+with ``env_file=``, and never written anywhere.
 
 Keys never enter the config, so the resolved config, MLflow params and Hydra's files cannot hold
 them. What could still carry one is text that comes back from outside: an error message that
