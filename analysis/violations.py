@@ -98,5 +98,7 @@ def most_broken(violations: pd.DataFrame, top: int = 5) -> pd.DataFrame:
         ["plans_violating", "plans"]
     ].sum()
     grouped["share_of_plans"] = grouped["plans_violating"] / grouped["plans"]
-    grouped = grouped.sort_values(["model", "plans_violating"], ascending=[True, False])
+    grouped = grouped.sort_values(
+        ["model", "plans_violating", "rule"], ascending=[True, False, True]
+    )  # ties by rule name, so the order never depends on the sort
     return grouped.groupby("model").head(top).reset_index(drop=True)
