@@ -86,3 +86,17 @@ def test_ruckig_segments_respect_limits_and_stay_on_the_line():
         # Phase synchronisation: every sample lies on the straight line from qa to qb.
         s = (pos - qa) @ (qb - qa) / np.dot(qb - qa, qb - qa)
         np.testing.assert_allclose(pos, qa + s[:, None] * (qb - qa), atol=1e-6)
+
+
+def test_numpy_evaluation_matches_the_pytorch_kinematics_chain():
+    import torch
+
+    from vlmplan.motion.kinematics import kinematics_for
+    from vlmplan.tasks import get_task
+
+    kin = kinematics_for(get_task("ycb_hard"))
+    q = np.random.default_rng(3).uniform(kin.lower, kin.upper, size=(64, 7))
+    jac, pose = kin.chain.jacobian(torch.as_tensor(q), ret_eef_pose=True)
+    fast_pose, fast_jac = kin.fast.fk_jacobian(q)
+    assert np.abs(fast_pose - pose.numpy()).max() < 1e-12
+    assert np.abs(fast_jac - jac.numpy()).max() < 1e-12

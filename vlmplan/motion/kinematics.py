@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlmplan.motion.chain import NumpyChain
 from vlmplan.tasks.scene import (
     HOME_QPOS,
     ROBOT_BASE_BODY,
@@ -52,12 +53,10 @@ class PandaKinematics:
         import pytorch_kinematics as pk
         import torch
 
-        torch.set_num_threads(
-            1
-        )  # small batches: threads cost more than they give, and vary results
-        self.torch = torch
+        torch.set_num_threads(1)  # building only; evaluation is NumPy (vlmplan.motion.chain)
         full = pk.build_chain_from_mjcf(scene_xml(task), body=ROBOT_BASE_BODY)
         self.chain = pk.SerialChain(full, TCP_SITE).to(dtype=torch.float64)
+        self.fast = NumpyChain(self.chain)  # the same chain, evaluated without torch overhead
         limits = np.asarray(self.chain.get_joint_limits(), dtype=float)
         self.lower, self.upper = limits[0], limits[1]
         model = compiled_model(task)
@@ -68,8 +67,6 @@ class PandaKinematics:
         base = model.body(ROBOT_BASE_BODY).id
         self.base_pos = data.xpos[base].copy()
         self.base_rot = data.xmat[base].reshape(3, 3).copy()
-        self._lower_t = torch.tensor(self.lower)
-        self._upper_t = torch.tensor(self.upper)
 
     # -- frames ------------------------------------------------------------------------------
     def _to_base(self, poses_world: np.ndarray) -> np.ndarray:
@@ -81,12 +78,7 @@ class PandaKinematics:
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """TCP poses (B, 4, 4) in the world for joint vectors (B, 7)."""
-        q = np.atleast_2d(q)
-        m = (
-            self.chain.forward_kinematics(self.torch.as_tensor(q, dtype=self.torch.float64))
-            .get_matrix()
-            .numpy()
-        )
+        m = self.fast.fk(np.atleast_2d(q))
         out = np.empty_like(m)
         out[:, :3, :3] = self.base_rot @ m[:, :3, :3]
         out[:, :3, 3] = m[:, :3, 3] @ self.base_rot.T + self.base_pos
@@ -106,57 +98,47 @@ class PandaKinematics:
         Stops when every row has converged or stalled (an unreachable target stops improving),
         so one hopeless candidate does not cost the whole iteration budget.
         """
-        torch = self.torch
-        target = torch.as_tensor(self._to_base(np.asarray(targets_world, dtype=float)))
-        q = torch.as_tensor(np.clip(seeds, self.lower, self.upper), dtype=torch.float64).clone()
-        seed_t = q.clone()
+        target = self._to_base(np.asarray(targets_world, dtype=float))
+        q = np.clip(np.asarray(seeds, dtype=np.float64), self.lower, self.upper)
+        seed = q.copy()
         t_pos, t_rot = target[:, :3, 3], target[:, :3, :3]
-        eye = (damping**2) * torch.eye(6, dtype=torch.float64)
-        history: list = []
+        eye = (damping**2) * np.eye(6)
+        history: list[np.ndarray] = []
         pos_err = rot_err = done = None
         for it in range(max_iter):
-            jac, pose = self.chain.jacobian(q, ret_eef_pose=True)
+            pose, jac = self.fast.fk_jacobian(q)
             e_pos = t_pos - pose[:, :3, 3]
-            e_rot = 0.5 * torch.linalg.cross(pose[:, :3, :3], t_rot, dim=1).sum(
-                dim=2
-            )  # sum_i r_i x t_i
-            pos_err, rot_err = e_pos.norm(dim=1), e_rot.norm(dim=1)
+            e_rot = 0.5 * np.cross(pose[:, :3, :3], t_rot, axis=1).sum(axis=2)  # sum_i r_i x t_i
+            pos_err, rot_err = np.linalg.norm(e_pos, axis=1), np.linalg.norm(e_rot, axis=1)
             done = (pos_err < POS_TOL) & (rot_err < ROT_TOL)
             score = pos_err + 0.1 * rot_err
             history.append(score)
-            stalled = torch.zeros_like(done)
-            if it >= 16:
-                stalled = score > 0.9 * history[-8]
-            if bool((done | stalled).all()):
+            stalled = score > 0.9 * history[-8] if it >= 16 else np.zeros_like(done)
+            if (done | stalled).all():
                 break
-            err = torch.cat([e_pos, e_rot], dim=1).unsqueeze(2)
-            dq = self._dls_step(jac, err, eye, seed_t - q)
+            err = np.concatenate([e_pos, e_rot], axis=1)[:, :, None]
+            dq = self._dls_step(jac, err, eye, seed - q)
             # A joint pinned at a limit and pushed past it drops out of that row's step.
-            blocked = ((q <= self._lower_t + 1e-9) & (dq < 0)) | (
-                (q >= self._upper_t - 1e-9) & (dq > 0)
-            )
-            if bool(blocked.any()):
-                dq = self._dls_step(
-                    jac * (~blocked).unsqueeze(1), err, eye, (seed_t - q) * (~blocked)
-                )
-            scale = (dq.abs().max(dim=1, keepdim=True).values / 0.4).clamp(
-                min=1.0
-            )  # at most 0.4 rad a step
-            dq = torch.where(done.unsqueeze(1), torch.zeros_like(dq), dq / scale)
-            q = torch.clamp(q + dq, self._lower_t, self._upper_t)
+            blocked = ((q <= self.lower + 1e-9) & (dq < 0)) | ((q >= self.upper - 1e-9) & (dq > 0))
+            if blocked.any():
+                free = ~blocked
+                dq = self._dls_step(jac * free[:, None, :], err, eye, (seed - q) * free)
+            scale = np.maximum(np.abs(dq).max(axis=1, keepdims=True) / 0.4, 1.0)  # <= 0.4 rad
+            dq = np.where(done[:, None], 0.0, dq / scale)
+            q = np.clip(q + dq, self.lower, self.upper)
         assert pos_err is not None and rot_err is not None and done is not None
-        return IKResult(
-            q.numpy().copy(), done.numpy().copy(), pos_err.numpy().copy(), rot_err.numpy().copy()
-        )
+        return IKResult(q, done, pos_err, rot_err)
 
-    def _dls_step(self, jac, err, eye, toward_seed):
+    @staticmethod
+    def _dls_step(jac, err, eye, toward_seed):
         """Damped least-squares step on the task, plus a pull towards the seed in the null
         space: of the redundant Panda's many solutions, the one near the seed (continuity)."""
-        jt = jac.transpose(1, 2)
-        pinv = jt @ self.torch.linalg.inv(jac @ jt + eye)
-        task = (pinv @ err).squeeze(2)
-        null = toward_seed.unsqueeze(2) - pinv @ (jac @ toward_seed.unsqueeze(2))
-        return task + NULL_GAIN * null.squeeze(2)
+        jt = jac.transpose(0, 2, 1)
+        pinv = jt @ np.linalg.inv(jac @ jt + eye)
+        task = (pinv @ err)[:, :, 0]
+        toward = toward_seed[:, :, None]
+        null = toward - pinv @ (jac @ toward)
+        return task + NULL_GAIN * null[:, :, 0]
 
     def solve_with_restarts(
         self,
