@@ -12,7 +12,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -20,7 +19,6 @@ from analysis import summary as summary_mod
 from tests.fakeserver import FakeServer, Truncated, completion
 from tests.test_tracking import by_kind, runs
 
-ROOT = Path(__file__).resolve().parents[2]
 SENTINEL = "sk-vlmplan-SENTINEL-7c1e0f5a9b2d4e6f"
 TRIALS = 8
 # (fault, how many attempts it lasts: 1 = absorbed by the retry, None = every attempt)
