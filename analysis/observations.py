@@ -12,6 +12,7 @@ CFP, corrections of possible corrections for PCR and NCR. For NCR lower is bette
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from typing import Any
 
 import pandas as pd
 
-from analysis.stats import ALPHA, Proportion, ZTest, holm, two_proportion_ztest
+from analysis.stats import ALPHA, UNDEFINED, Proportion, ZTest, holm, two_proportion_ztest
 from analysis.summary import RATES
 
 TRIAL_RATES = ("GAR", "TCR", "CFP")
@@ -149,14 +150,11 @@ def pair_tests(
                 if ca.proportion is not None and cb.proportion is not None:
                     test = two_proportion_ztest(ca.proportion, cb.proportion)
                 else:
-                    test = ZTest(None, None)
+                    test = UNDEFINED
                 tests.append(PairTest(env, model, a, b, metric, ca, cb, test))
     if use_holm:
         adjusted = holm([t.test.p_value for t in tests])
-        tests = [
-            PairTest(t.env, t.model, t.a, t.b, t.metric, t.a_cell, t.b_cell, t.test, q)
-            for t, q in zip(tests, adjusted, strict=True)
-        ]
+        tests = [dataclasses.replace(t, p_adjusted=q) for t, q in zip(tests, adjusted, strict=True)]
     return tests
 
 
