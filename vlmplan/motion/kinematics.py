@@ -105,18 +105,24 @@ class PandaKinematics:
         eye = (damping**2) * np.eye(6)
         history: list[np.ndarray] = []
         pos_err = rot_err = done = None
+        err = np.empty((q.shape[0], 6, 2))
         for it in range(max_iter):
             pose, jac = self.fast.fk_jacobian(q)
             e_pos = t_pos - pose[:, :3, 3]
-            e_rot = 0.5 * np.cross(pose[:, :3, :3], t_rot, axis=1).sum(axis=2)  # sum_i r_i x t_i
-            pos_err, rot_err = np.linalg.norm(e_pos, axis=1), np.linalg.norm(e_rot, axis=1)
+            # sum_i r_i x t_i over the columns of the two rotations, as vee(T R^T - R T^T).
+            x = t_rot @ pose[:, :3, :3].transpose(0, 2, 1)
+            e_rot = 0.5 * np.stack(
+                [x[:, 2, 1] - x[:, 1, 2], x[:, 0, 2] - x[:, 2, 0], x[:, 1, 0] - x[:, 0, 1]], axis=1
+            )
+            pos_err = np.sqrt((e_pos * e_pos).sum(axis=1))
+            rot_err = np.sqrt((e_rot * e_rot).sum(axis=1))
             done = (pos_err < POS_TOL) & (rot_err < ROT_TOL)
             score = pos_err + 0.1 * rot_err
             history.append(score)
-            stalled = score > 0.9 * history[-8] if it >= 16 else np.zeros_like(done)
+            stalled = score > 0.9 * history[-5] if it >= 8 else np.zeros_like(done)
             if (done | stalled).all():
                 break
-            err = np.concatenate([e_pos, e_rot], axis=1)[:, :, None]
+            err[:, :3, 0], err[:, 3:, 0] = e_pos, e_rot
             dq = self._dls_step(jac, err, eye, seed - q)
             # A joint pinned at a limit and pushed past it drops out of that row's step.
             blocked = ((q <= self.lower + 1e-9) & (dq < 0)) | ((q >= self.upper - 1e-9) & (dq > 0))
@@ -132,13 +138,31 @@ class PandaKinematics:
     @staticmethod
     def _dls_step(jac, err, eye, toward_seed):
         """Damped least-squares step on the task, plus a pull towards the seed in the null
-        space: of the redundant Panda's many solutions, the one near the seed (continuity)."""
-        jt = jac.transpose(0, 2, 1)
-        pinv = jt @ np.linalg.inv(jac @ jt + eye)
-        task = (pinv @ err)[:, :, 0]
-        toward = toward_seed[:, :, None]
-        null = toward - pinv @ (jac @ toward)
-        return task + NULL_GAIN * null[:, :, 0]
+        space: of the redundant Panda's many solutions, the one near the seed (continuity).
+        ``err`` is (B, 6, 2) with the task error in column 0; column 1 is scratch."""
+        err[:, :, 1] = (jac @ toward_seed[:, :, None])[:, :, 0]
+        # J^T (J J^T + d^2 I)^-1 [e, J t]: the task step and the seed pull's task part at once.
+        y = jac.transpose(0, 2, 1) @ np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, err)
+        return y[:, :, 0] + NULL_GAIN * (toward_seed - y[:, :, 1])
+
+    def turned_seeds(self, targets_world: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``q`` with the base joint turned by the target's azimuth from the current TCP and the
+        last joint by the rest of the turn about the vertical: the arm keeps its shape, so
+        damped least squares starts near the target instead of taking its capped steps around
+        the base (a move across the table takes 12 to 17 iterations from ``q`` itself)."""
+        target = self._to_base(np.asarray(targets_world, dtype=float))
+        pose, jac = self.fast.fk_jacobian(q[None])
+        here, rot = pose[0, :3, 3], pose[0, :3, :3]
+        turn = np.arctan2(target[:, 1, 3], target[:, 0, 3]) - np.arctan2(here[1], here[0])
+        yaw_here = np.arctan2(rot[1, 0], rot[0, 0])
+        yaw = np.arctan2(target[:, 1, 0], target[:, 0, 0])
+        rest = (yaw - yaw_here - turn + np.pi) % (2 * np.pi) - np.pi
+        seeds = np.repeat(q[None].astype(np.float64), len(target), axis=0)
+        seeds[:, 0] += (turn + np.pi) % (2 * np.pi) - np.pi
+        wrist = jac[0, 5, -1]  # the last joint's axis, vertical component (about -1: hand down)
+        if abs(wrist) > 0.5:
+            seeds[:, -1] += rest / wrist
+        return np.clip(seeds, self.lower, self.upper)
 
     def solve_with_restarts(
         self,
@@ -147,12 +171,17 @@ class PandaKinematics:
         restarts: int = 6,
         rng_seed: int = 0,
         restart_all: bool = False,
+        turn: bool = False,
     ) -> IKResult:
         """Solve from ``seed``; where the seed fails (every target, or with ``restart_all`` any
-        target), the missed targets get ``restarts`` random seeds each, in one batch."""
+        target), the missed targets get ``restarts`` random seeds each, in one batch. With
+        ``turn``, each target's first seed is ``seed`` turned towards it (``turned_seeds``)."""
         targets_world = np.asarray(targets_world, dtype=float)
         n = targets_world.shape[0]
-        first = self.solve(targets_world, np.repeat(seed[None], n, axis=0))
+        first_seeds = (
+            self.turned_seeds(targets_world, seed) if turn else np.repeat(seed[None], n, axis=0)
+        )
+        first = self.solve(targets_world, first_seeds)
         missing = np.flatnonzero(~first.ok)
         if first.ok.any() and not restart_all or missing.size == 0 or restarts == 0:
             return first
