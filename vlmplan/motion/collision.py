@@ -4,6 +4,11 @@ For checking, geoms are split into *movers* (the robot and the held object) and 
 (table, floor, receptacles and the other objects) through MuJoCo's contype/conaffinity bits, so
 ``mj_collision`` only reports mover-obstacle pairs; physics (settling a released object) puts
 the model's own bits back.
+
+Sweeps advance conservatively: ``probe`` reads a lower bound on the movers' clearance (bounding
+spheres against the obstacles' boxes, then MuJoCo's contacts within a margin), and ``speed``,
+``accel`` and ``travel`` bound how far any point of the movers moves along a joint-space line,
+so that a check may come as far on as the clearance allows (``docs/motion.md``).
 """
 
 from __future__ import annotations
@@ -63,50 +68,261 @@ class CollisionWorld:
                 [object_of.get(b) == obj.name for b in body_names]
             )
         self.collidable = collidable
+        self.physics_margin = m.geom_margin.copy()
+        self.physics_body = (
+            m.body_contype.copy(),
+            m.body_conaffinity.copy(),
+            m.body_margin.copy(),
+        )
+        # Which collidable robot geoms each arm joint moves (the base and the mount never move).
+        arm_joints = [m.joint(f"robot0_joint{i}").id for i in range(1, 8)]
+        self.arm_joints = np.array(arm_joints)
+        first = arm_joints[0]  # the joints' rows in MuJoCo's arrays: a slice where contiguous
+        contiguous = arm_joints == list(range(first, first + len(arm_joints)))
+        self._joint_rows = slice(first, first + len(arm_joints)) if contiguous else self.arm_joints
+        moved_by = np.zeros((len(arm_joints), m.ngeom), dtype=bool)
+        for g in range(m.ngeom):
+            body = int(m.geom_bodyid[g])
+            while body > 0:
+                for i, j in enumerate(arm_joints):
+                    if int(m.jnt_bodyid[j]) == body:
+                        moved_by[i, g] = True
+                body = int(m.body_parentid[body])
+        self.moved_by = moved_by & collidable & self.robot_geoms
+        self._is_box = m.geom_type == mujoco.mjtGeom.mjGEOM_BOX
+        self._is_mover = np.zeros(m.ngeom, dtype=bool)
+        self.margin = 0.0
+        self._moving = np.zeros(0, dtype=int)
+        self._moving_by = np.zeros((len(arm_joints), 0), dtype=bool)
+        self._deepest = np.zeros(0, dtype=int)
+        self._reach = np.zeros(len(arm_joints))
+        # Configuration-independent bounds by the triangle inequality along the chain: from
+        # joint i's anchor to each body's origin, and to any point of each geom.
+        self._body_reach = np.zeros((len(arm_joints), m.nbody))
+        for i, j in enumerate(arm_joints):
+            b0 = int(m.jnt_bodyid[j])
+            for b in range(m.nbody):
+                path, k = [], b
+                while k > 0 and k != b0:
+                    path.append(k)
+                    k = int(m.body_parentid[k])
+                if k != b0:
+                    continue
+                r = float(np.linalg.norm(m.jnt_pos[j]))
+                for k in path:
+                    r += float(np.linalg.norm(m.body_pos[k]))
+                    for jj in range(m.body_jntadr[k], m.body_jntadr[k] + m.body_jntnum[k]):
+                        r += 2.0 * float(np.linalg.norm(m.jnt_pos[jj]))
+                self._body_reach[i, b] = r
+        self._chain_reach = (
+            self._body_reach[:, m.geom_bodyid] + np.linalg.norm(m.geom_pos, axis=1) + m.geom_rbound
+        )
 
-    def check_mode(self, held: str | None) -> None:
-        """Movers: contype 0, conaffinity 1; obstacles: contype 1, conaffinity 0."""
-        m = self.scene.model
+    def check_mode(self, held: str | None, allowed: str | None = None, margin: float = 0.0) -> None:
+        """Set the contact bits so that ``mj_collision`` reports only mover-obstacle pairs:
+        movers have contype 0 and conaffinity 1|2, obstacles contype 1 and conaffinity 0. The
+        ``allowed`` object's geoms get contype 2 and the fingers conaffinity 1, so the fingers'
+        pairs with it (they may touch it) are not even collided. The moving geoms get contact
+        ``margin`` (see ``probe``). Needs the current kinematics (with the held object)."""
+        m, d = self.scene.model, self.scene.data
         movers = self.robot_geoms.copy()
+        moving = self.moved_by.any(axis=0)
+        moved_by = self.moved_by.copy()
+        held_geoms = np.zeros(m.ngeom, dtype=bool)
         if held is not None:
             movers |= self.object_geoms[held]
-        m.geom_contype[:] = np.where(self.collidable & ~movers, 1, 0)
-        m.geom_conaffinity[:] = np.where(self.collidable & movers, 1, 0)
+            held_geoms = self.object_geoms[held] & self.collidable
+            moving = moving | held_geoms
+            moved_by |= held_geoms  # the held object moves with the hand: every joint moves it
+        obstacles = self.collidable & ~movers
+        allowed_geoms = (
+            self.object_geoms[allowed] & obstacles
+            if allowed is not None
+            else np.zeros(m.ngeom, dtype=bool)
+        )
+        m.geom_contype[:] = np.where(obstacles, np.where(allowed_geoms, 2, 1), 0)
+        m.geom_conaffinity[:] = np.where(
+            self.collidable & movers, np.where(self.finger_geoms, 1, 3), 0
+        )
+        self._is_mover = self.collidable & movers
+        self._moving = np.flatnonzero(moving)
+        self.margin = margin
+        m.geom_margin[:] = 0.0
+        m.geom_margin[self._moving] = margin
+        self._sync_bodies()
+        self._moving_by = moved_by[:, self._moving]
+        self._moving_rbound = m.geom_rbound[self._moving]
+        # The last arm joint that moves each of them (joints move everything after them).
+        self._deepest = self._moving_by.shape[0] - 1 - np.argmax(self._moving_by[::-1], axis=0)
+        # r_i: how far any point joint i moves can be from its anchor, in any configuration.
+        reach = np.where(self.moved_by, self._chain_reach, 0.0)
+        if held is not None:
+            # The held object is rigid with the hand: as far from the hand as it is now.
+            hand = int(m.site_bodyid[self.scene.tcp_site])
+            off = np.linalg.norm(d.geom_xpos[held_geoms] - d.xpos[hand], axis=1)
+            held_reach = self._body_reach[:, hand, None] + off + m.geom_rbound[held_geoms]
+            reach = np.concatenate([reach, held_reach], axis=1)
+        self._reach = reach.max(axis=1)
+        # The obstacles do not move while checking: their world-aligned bounding boxes, and
+        # which (moving geom, obstacle) pairs are not checked.
+        ids = np.flatnonzero(obstacles)
+        rot = d.geom_xmat[ids].reshape(-1, 3, 3)
+        aabb = m.geom_aabb[ids]
+        self._obstacle_centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
+        self._obstacle_half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
+        # Less each moving geom's bounding radius; never for the fingers and the allowed object.
+        self._sphere_offset = (
+            np.where(np.outer(self.finger_geoms[self._moving], allowed_geoms[ids]), np.inf, 0.0)
+            - m.geom_rbound[self._moving][:, None]
+        )
 
     def physics_mode(self) -> None:
         m = self.scene.model
         m.geom_contype[:] = self.physics_contype
         m.geom_conaffinity[:] = self.physics_conaffinity
+        m.geom_margin[:] = self.physics_margin
+        m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = self.physics_body
 
-    def first_collision(self, allowed_object: str | None = None) -> Collision | None:
-        """Collide the current configuration (positions already set) and report the deepest
-        mover-obstacle penetration, ignoring the fingers touching ``allowed_object``.
+    def _sync_bodies(self) -> None:
+        """MuJoCo's broad phase filters body pairs by per-body bits and margins that the
+        compiler derived from the geoms (an OR of their bits, the largest margin): derive them
+        again from the geoms' current values, or pairs within a margin set at run time are
+        never collided."""
+        m = self.scene.model
+        contype = np.zeros(m.nbody, dtype=m.body_contype.dtype)
+        conaffinity = np.zeros(m.nbody, dtype=m.body_conaffinity.dtype)
+        margin = np.zeros(m.nbody)
+        np.bitwise_or.at(contype, m.geom_bodyid, m.geom_contype)
+        np.bitwise_or.at(conaffinity, m.geom_bodyid, m.geom_conaffinity)
+        np.maximum.at(margin, m.geom_bodyid, m.geom_margin)
+        m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = contype, conaffinity, margin
 
-        (No contact margins: MuJoCo's box-box routine reports bogus depths with a margin when
-        boxes touch, so clearances cannot be read off safely; sweeps step at a fixed stride.)"""
+    def speed(self, dq: np.ndarray) -> float:
+        """The fastest any point of a moving geom moves per unit of f when the arm moves along
+        the joint-space line q + f dq, at the current kinematics.
+
+        A point p on a geom moved by joints 1..k moves at p' = sum_i dq_i w_i x (p - a_i) (w_i
+        joint i's axis, a_i its anchor): at the geom's centre c this is exact, and p is within
+        the geom's bounding radius rho of c, so |p'| <= |c'| + rho |sum_i dq_i w_i|."""
+        d = self.scene.data
+        centres = d.geom_xpos[self._moving]
+        anchors = d.xanchor[self._joint_rows]
+        w = d.xaxis[self._joint_rows] * dq[:, None]
+        # Joints 1..k move a geom: prefix sums give its angular velocity and sum_i w_i x a_i.
+        omega = np.cumsum(w, axis=0)[self._deepest]
+        v_centre = _cross(omega, centres) - np.cumsum(_cross(w, anchors), axis=0)[self._deepest]
+        speed = np.sqrt(np.einsum("ij,ij->i", v_centre, v_centre))
+        speed += self._moving_rbound * np.sqrt(np.einsum("ij,ij->i", omega, omega))
+        return float(speed.max(initial=0.0))
+
+    def accel(self, dq: np.ndarray) -> float:
+        """A bound, valid in every configuration, on the acceleration per unit of f squared of
+        any point p of a moving geom along q + f dq. Differentiating p' once more, joint i's
+        axis turns with its parent (at most S_i = sum_{j<i} |dq_j|) and p moves relative to
+        a_i at most S_i r_i + sum_{j>=i} |dq_j| r_j, so
+        |p''| <= sum_i |dq_i| (2 S_i r_i + sum_{j>=i} |dq_j| r_j), with r_i >= |p - a_i| for
+        every point joint i moves (``docs/motion.md``)."""
+        adq = np.abs(dq)
+        prefix = np.cumsum(adq)
+        moment = adq * self._reach
+        return float(2.0 * np.dot(moment, prefix - adq) + np.dot(moment, prefix))
+
+    def travel(self, dq: np.ndarray) -> float:
+        """A bound, valid in every configuration, on how far any point of a moving geom moves
+        per unit of f along q + f dq: sum_i |dq_i| r_i."""
+        return float(np.abs(dq) @ self._reach)
+
+    def _sphere_clearance(self) -> float:
+        """A lower bound on the distance between the moving geoms and the obstacles: each
+        moving geom's bounding sphere against each obstacle's world-aligned bounding box."""
+        gap = self.scene.data.geom_xpos[self._moving][:, None, :] - self._obstacle_centre
+        np.abs(gap, out=gap)
+        gap -= self._obstacle_half
+        np.maximum(gap, 0.0, out=gap)
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", gap, gap))
+        dist += self._sphere_offset
+        return float(dist.min(initial=np.inf))
+
+    def probe(self, near: bool = False) -> tuple[float, Collision | None]:
+        """In check mode, at the current kinematics: a lower bound on the distance between the
+        movers and the obstacles, and the deepest penetration beyond PENETRATION_TOL, if any,
+        as ``first_collision`` reports it.
+
+        First the bounding spheres against the obstacles' boxes; where that bound is below the
+        margin, one ``mj_collision`` with the margin: MuJoCo reports every pair closer than
+        the margin with its signed distance (the margin where none is). Box-box pairs are the
+        exception (MuJoCo's box-box routine reports wrong distances with a margin, too large
+        by up to 2 cm in our tests and bogus depths when boxes touch): for them the mover
+        box's bounding sphere against the box counts, and where that may touch, the
+        penetration is decided by a collision without margins. With ``near`` (the last probe
+        found something within the margin), the spheres are skipped: they would not help."""
         m, d = self.scene.model, self.scene.data
-        mujoco.mj_kinematics(m, d)
+        if not near:
+            bound = self._sphere_clearance()
+            if bound >= self.margin:
+                return bound, None
+        mujoco.mj_collision(m, d)
+        n = d.ncon
+        if n == 0:
+            return self.margin, None
+        geom = d.contact.geom[:n]
+        dist = d.contact.dist[:n]
+        first_moves = self._is_mover[geom[:, 0]]
+        mover = np.where(first_moves, geom[:, 0], geom[:, 1])
+        obstacle = np.where(first_moves, geom[:, 1], geom[:, 0])
+        boxes = self._is_box[mover] & self._is_box[obstacle]
+        if boxes.any():
+            dist = dist.copy()
+            dist[boxes] = self._sphere_box_distance(mover[boxes], obstacle[boxes])
+            if dist[boxes].min() <= 0.0:
+                m.geom_margin[self._moving] = 0.0
+                try:
+                    return 0.0, self.penetration()
+                finally:
+                    m.geom_margin[self._moving] = self.margin
+        k = int(np.argmin(dist))
+        if dist[k] < -PENETRATION_TOL:
+            hit = Collision(
+                self.geom_label[mover[k]], self.geom_label[obstacle[k]], float(-dist[k])
+            )
+            return 0.0, hit
+        return max(float(dist[k]), 0.0), None
+
+    def _sphere_box_distance(self, spheres: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Distance from the bounding spheres of geoms ``spheres`` to the boxes ``boxes``
+        (negative where they overlap): a lower bound on the geoms' distance."""
+        m, d = self.scene.model, self.scene.data
+        rel = d.geom_xpos[spheres] - d.geom_xpos[boxes]
+        local = np.einsum("nji,nj->ni", d.geom_xmat[boxes].reshape(-1, 3, 3), rel)
+        outside = np.maximum(np.abs(local) - m.geom_size[boxes], 0.0)
+        return np.sqrt((outside * outside).sum(axis=1)) - m.geom_rbound[spheres]
+
+    def first_collision(self) -> Collision | None:
+        """Collide the current configuration (positions already set) and report the deepest
+        mover-obstacle penetration (in check mode without margins)."""
+        mujoco.mj_kinematics(self.scene.model, self.scene.data)
+        return self.penetration()
+
+    def penetration(self) -> Collision | None:
+        """``first_collision`` at the current kinematics (``mj_kinematics`` already run)."""
+        m, d = self.scene.model, self.scene.data
         mujoco.mj_collision(m, d)
         n = d.ncon
         if n == 0:
             return None
         dist = d.contact.dist[:n]
-        hits = np.flatnonzero(dist < -PENETRATION_TOL)
-        if hits.size == 0:
+        k = int(np.argmin(dist))
+        if dist[k] >= -PENETRATION_TOL:
             return None
-        geoms = d.contact.geom[:n]
-        worst: Collision | None = None
-        for i in hits:
-            g1, g2 = int(geoms[i, 0]), int(geoms[i, 1])
-            mover, obstacle = (g1, g2) if m.geom_conaffinity[g1] else (g2, g1)
-            if (
-                allowed_object is not None
-                and self.finger_geoms[mover]
-                and self.object_geoms[allowed_object][obstacle]
-            ):
-                continue
-            if worst is None or -dist[i] > worst.depth:
-                worst = Collision(
-                    self.geom_label[mover], self.geom_label[obstacle], float(-dist[i])
-                )
-        return worst
+        g1, g2 = (int(g) for g in d.contact.geom[k])
+        mover, obstacle = (g1, g2) if self._is_mover[g1] else (g2, g1)
+        return Collision(self.geom_label[mover], self.geom_label[obstacle], float(-dist[k]))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (n, 3) arrays (``np.cross`` costs more on small arrays)."""
+    out = np.empty(a.shape)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out

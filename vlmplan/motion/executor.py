@@ -34,7 +34,8 @@ FINGER_MARGIN = 0.01  # open fingers clear a narrow object by this much on each 
 RELEASE_OPENING = 0.006  # and open this much beyond it to let go
 MAX_HALF_OPENING = 0.04
 TIP_BELOW_TCP = 0.005  # the pads' lowest point below the TCP
-SWEEP_STEP = 0.008  # m: no point of the arm moves further between two collision checks
+SWEEP_STEP = 0.008  # m: no point of the movers moves further between two collision checks...
+CLEAR_MARGIN = 0.02  # m: ...unless it is further than that from everything (MuJoCo's margin)
 VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
 VERTICAL_TOL = 0.004  # m the hand may stray from the vertical line between levels
 GRIPPER_ACTUATION_S = 0.5  # robot time to close or open the gripper
@@ -142,6 +143,7 @@ class MotionExecutor:
                 "robot0_joint7",
             )
         ]
+        self._quat = np.empty(4)
         self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
         self._frozen_dadr = np.concatenate([scene.arm_dadr, scene.finger_dadr])
 
@@ -369,7 +371,9 @@ class MotionExecutor:
                 above = pose.copy()
                 above[2, 3] = z
                 targets.append(above)
-            sol = self.kin.solve_with_restarts(np.stack(targets), q0, rng_seed=_target_seed(xyz))
+            sol = self.kin.solve_with_restarts(
+                np.stack(targets), q0, rng_seed=_target_seed(xyz), turn=True
+            )
             found = [(i, sol.q[i]) for i in range(len(low_poses)) if sol.ok[i]]
             if found:
                 self._above_z_used = z
@@ -623,8 +627,9 @@ class MotionExecutor:
     def _sweep(
         self, plan: _Plan, path: np.ndarray, held: str | None, allowed: str | None, doing: str
     ) -> None:
-        """Time the joint path and collision-check it piece by piece, densely enough that no
-        point of the movers travels more than SWEEP_STEP between two checks."""
+        """Time the joint path and collision-check it piece by piece: between two checks no
+        point of the movers travels further than SWEEP_STEP, or than its clearance at the last
+        check where that is more (it cannot touch anything on the way)."""
         segment = self.timer.path(path)
         plan.segments.append(segment)
         scene = self.scene
@@ -635,37 +640,61 @@ class MotionExecutor:
                 scene.data.qpos[scene.finger_qadr].copy(),
             )
         )
-        self.world.check_mode(held)
+        self._kinematics(held)
+        self.world.check_mode(held, allowed, CLEAR_MARGIN)
         try:
+            clearance, _ = self.world.probe()  # the start was checked as the last end
             for qa, qb in zip(path[:-1], path[1:], strict=False):
-                n = max(1, math.ceil(self._travel_bound(qa, qb, held) / SWEEP_STEP))
-                delta = qb - qa
-                for k in range(1, n + 1):
-                    scene.set_arm(qa + delta * (k / n))
-                    if held is not None:
-                        self._carry()
-                    hit = self.world.first_collision(allowed)
-                    if hit is not None:
-                        raise Rejected(self._collision_message(hit, doing))
+                clearance = self._sweep_piece(qa, qb, held, doing, clearance)
         finally:
             self.world.physics_mode()
 
-    def _travel_bound(self, qa: np.ndarray, qb: np.ndarray, held: str | None) -> float:
-        """An upper bound on how far any point of the arm (or held object) moves from qa to qb:
-        a point at distance r from joint i's axis moves at most r |dq_i|."""
-        m, d = self.scene.model, self.scene.data
-        extent = 0.12  # the hand and fingers beyond the TCP
+    def _sweep_piece(
+        self,
+        qa: np.ndarray,
+        qb: np.ndarray,
+        held: str | None,
+        doing: str,
+        clearance: float,
+    ) -> float:
+        """Conservative advancement from qa (the current configuration, ``clearance`` away from
+        every obstacle) to qb along the straight joint-space line; returns qb's clearance.
+
+        The next check comes after any point of the movers has moved as far as the clearance
+        (nothing can be touched on the way), or SWEEP_STEP where that is more; each check
+        reads the clearance again (``CollisionWorld.probe``) and rejects a penetration. How far
+        points move comes from bounds on their speed and acceleration along the line
+        (``CollisionWorld.speed``, ``accel`` and ``travel``)."""
+        world = self.world
+        delta = qb - qa
+        travel = world.travel(delta)
+        if travel <= 0.0:
+            return clearance
+        accel = world.accel(delta)
+        speed = f_ref = -1.0  # read when first needed
+        f = 0.0
+        while f < 1.0:
+            step = max(SWEEP_STEP, clearance)
+            h = step / travel
+            if f + h < 1.0:  # a tighter bound may reach further
+                if speed < 0.0 or speed + accel * (f - f_ref) > 3.0 * speed:
+                    speed, f_ref = world.speed(delta), f
+                v = speed + accel * (f - f_ref)
+                # The largest h with v h + accel h^2 / 2 <= step.
+                h = max(h, 2.0 * step / (v + math.sqrt(v * v + 2.0 * accel * step)))
+            f = 1.0 if f + h >= 1.0 else f + h
+            self.scene.set_arm(qa + delta * f)
+            self._kinematics(held)
+            clearance, hit = world.probe(near=clearance < CLEAR_MARGIN)
+            if hit is not None:
+                raise Rejected(self._collision_message(hit, doing))
+        return clearance
+
+    def _kinematics(self, held: str | None) -> None:
+        """Forward kinematics of the current configuration, the held object moved with the hand."""
         if held is not None:
-            spec = self.scene.task.object(held)
-            extent += spec.footprint_radius + spec.height
-        reach = np.zeros(7)
-        for q in (qa, qb):
-            self.scene.set_arm(q)
-            mujoco.mj_kinematics(m, d)
-            tcp = d.site_xpos[self.scene.tcp_site]
-            for i, j in enumerate(self._joint_ids):
-                reach[i] = max(reach[i], float(np.linalg.norm(tcp - d.xanchor[j])) + extent)
-        return float(np.sum(reach * np.abs(qb - qa)))
+            self._carry()  # from the hand's pose by mj_kinematics; the object's geoms follow next
+        mujoco.mj_kinematics(self.scene.model, self.scene.data)
 
     @staticmethod
     def _collision_message(hit: Collision, doing: str) -> str:
@@ -688,11 +717,19 @@ class MotionExecutor:
         self.scene.set_object_pose(obj, pose[:3, 3], _mat_to_quat(pose[:3, :3]))
 
     def _carry(self) -> None:
-        """Move the held object rigidly with the hand."""
+        """Move the held object rigidly with the hand (by the hand's pose from mj_kinematics)."""
         grip = self.grip
         assert grip is not None
-        mujoco.mj_kinematics(self.scene.model, self.scene.data)
-        self._set_object_matrix(grip.obj, self._tcp_pose() @ grip.tcp_to_obj)
+        scene = self.scene
+        d = scene.data
+        mujoco.mj_kinematics(scene.model, d)
+        rot = d.site_xmat[scene.tcp_site].reshape(3, 3)
+        a = scene.obj_qadr[grip.obj]
+        d.qpos[a : a + 3] = rot @ grip.tcp_to_obj[:3, 3] + d.site_xpos[scene.tcp_site]
+        mujoco.mju_mat2Quat(self._quat, (rot @ grip.tcp_to_obj[:3, :3]).reshape(-1))
+        d.qpos[a + 3 : a + 7] = self._quat
+        v = scene.obj_dadr[grip.obj]
+        d.qvel[v : v + 6] = 0.0
 
 
 def _target_seed(xyz: np.ndarray) -> int:

@@ -152,6 +152,13 @@ def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     )
 
 
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    start = int(idx[0])
+    return (
+        slice(start, start + len(idx)) if np.array_equal(idx, start + np.arange(len(idx))) else idx
+    )
+
+
 class Scene:
     """A task's live MuJoCo state: object poses, the arm, and who holds what."""
 
@@ -168,6 +175,8 @@ class Scene:
         jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
         self.arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ARM_JOINTS])
         self.arm_dadr = np.array([m.jnt_dofadr[jid(n)] for n in ARM_JOINTS])
+        # Slices where the addresses are contiguous (they are for the Panda): cheaper to set.
+        self._arm_q, self._arm_v = _as_slice(self.arm_qadr), _as_slice(self.arm_dadr)
         self.finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in FINGER_JOINTS])
         self.finger_dadr = np.array([m.jnt_dofadr[jid(n)] for n in FINGER_JOINTS])
         self.obj_qadr = {o.name: int(m.jnt_qposadr[jid(f"{o.name}_joint0")]) for o in task.objects}
@@ -192,8 +201,8 @@ class Scene:
         mujoco.mj_forward(self.model, self.data)
 
     def set_arm(self, q: np.ndarray) -> None:
-        self.data.qpos[self.arm_qadr] = q
-        self.data.qvel[self.arm_dadr] = 0.0
+        self.data.qpos[self._arm_q] = q
+        self.data.qvel[self._arm_v] = 0.0
 
     def arm_q(self) -> np.ndarray:
         return self.data.qpos[self.arm_qadr].copy()
