@@ -8,6 +8,7 @@ chain's Jacobian, batched over targets and restarts on the CPU.
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,7 @@ class PandaKinematics:
         import torch
 
         torch.set_num_threads(1)  # building only; evaluation is NumPy (vlmplan.motion.chain)
+        _single_threaded_blas()
         full = pk.build_chain_from_mjcf(scene_xml(task), body=ROBOT_BASE_BODY)
         self.chain = pk.SerialChain(full, TCP_SITE).to(dtype=torch.float64)
         self.fast = NumpyChain(self.chain)  # the same chain, evaluated without torch overhead
@@ -209,6 +211,20 @@ class PandaKinematics:
                     second.rot_err[block][best],
                 )
         return IKResult(q, ok, pos_err, rot_err)
+
+
+@functools.cache
+def _single_threaded_blas() -> None:
+    """The motion stack's linear algebra is on 3x3 to 7x7 matrices, where a second BLAS thread
+    only costs (OpenBLAS's threads spin: the motion benchmark ran 30 % slower with them). One
+    thread for the process, unless the user chose a count (OPENBLAS/OMP/MKL_NUM_THREADS)."""
+    if any(
+        v in os.environ for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    ):
+        return
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
 
 
 @functools.cache
