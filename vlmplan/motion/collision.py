@@ -30,6 +30,25 @@ FINGER_BODIES = (
 
 
 @dataclass(frozen=True)
+class _Mode:
+    """The contact settings and geom sets of one check mode (``CollisionWorld.check_mode``)."""
+
+    contype: np.ndarray
+    conaffinity: np.ndarray
+    margin: np.ndarray
+    bodies: tuple[np.ndarray, np.ndarray, np.ndarray]
+    is_mover: np.ndarray
+    moving: np.ndarray
+    moving_by: np.ndarray
+    moving_rbound: np.ndarray
+    deepest: np.ndarray
+    reach: np.ndarray
+    held_geoms: np.ndarray
+    obstacles: np.ndarray
+    sphere_offset: np.ndarray
+
+
+@dataclass(frozen=True)
 class Collision:
     mover: str  # "the gripper", "the arm" or the held object's name
     obstacle: str  # "the table", "the basket", an object's name
@@ -96,6 +115,7 @@ class CollisionWorld:
         self._moving_by = np.zeros((len(arm_joints), 0), dtype=bool)
         self._deepest = np.zeros(0, dtype=int)
         self._reach = np.zeros(len(arm_joints))
+        self._modes: dict[tuple[str | None, str | None, float], _Mode] = {}
         # Configuration-independent bounds by the triangle inequality along the chain: from
         # joint i's anchor to each body's origin, and to any point of each geom.
         self._body_reach = np.zeros((len(arm_joints), m.nbody))
@@ -125,6 +145,34 @@ class CollisionWorld:
         pairs with it (they may touch it) are not even collided. The moving geoms get contact
         ``margin`` (see ``probe``). Needs the current kinematics (with the held object)."""
         m, d = self.scene.model, self.scene.data
+        mode = self._modes.get((held, allowed, margin))
+        if mode is None:
+            mode = self._modes[(held, allowed, margin)] = self._mode(held, allowed, margin)
+        m.geom_contype[:] = mode.contype
+        m.geom_conaffinity[:] = mode.conaffinity
+        m.geom_margin[:] = mode.margin
+        m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = mode.bodies
+        self.margin = margin
+        self._is_mover, self._moving, self._moving_by = mode.is_mover, mode.moving, mode.moving_by
+        self._moving_rbound, self._deepest = mode.moving_rbound, mode.deepest
+        self._sphere_offset = mode.sphere_offset
+        self._reach = mode.reach
+        if held is not None:
+            # The held object is rigid with the hand: as far from the hand as it is now.
+            hand = int(m.site_bodyid[self.scene.tcp_site])
+            off = np.linalg.norm(d.geom_xpos[mode.held_geoms] - d.xpos[hand], axis=1)
+            held_reach = self._body_reach[:, hand, None] + off + m.geom_rbound[mode.held_geoms]
+            self._reach = np.maximum(mode.reach, held_reach.max(axis=1, initial=0.0))
+        # The obstacles do not move while checking: their world-aligned bounding boxes.
+        ids = mode.obstacles
+        rot = d.geom_xmat[ids].reshape(-1, 3, 3)
+        aabb = m.geom_aabb[ids]
+        self._obstacle_centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
+        self._obstacle_half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
+
+    def _mode(self, held: str | None, allowed: str | None, margin: float) -> _Mode:
+        """What ``check_mode`` sets, for one held object, allowed object and margin."""
+        m = self.scene.model
         movers = self.robot_geoms.copy()
         moving = self.moved_by.any(axis=0)
         moved_by = self.moved_by.copy()
@@ -140,40 +188,35 @@ class CollisionWorld:
             if allowed is not None
             else np.zeros(m.ngeom, dtype=bool)
         )
-        m.geom_contype[:] = np.where(obstacles, np.where(allowed_geoms, 2, 1), 0)
-        m.geom_conaffinity[:] = np.where(
+        contype = np.where(obstacles, np.where(allowed_geoms, 2, 1), 0).astype(m.geom_contype.dtype)
+        conaffinity = np.where(
             self.collidable & movers, np.where(self.finger_geoms, 1, 3), 0
-        )
-        self._is_mover = self.collidable & movers
-        self._moving = np.flatnonzero(moving)
-        self.margin = margin
-        m.geom_margin[:] = 0.0
-        m.geom_margin[self._moving] = margin
-        self._sync_bodies()
-        self._moving_by = moved_by[:, self._moving]
-        self._moving_rbound = m.geom_rbound[self._moving]
-        # The last arm joint that moves each of them (joints move everything after them).
-        self._deepest = self._moving_by.shape[0] - 1 - np.argmax(self._moving_by[::-1], axis=0)
-        # r_i: how far any point joint i moves can be from its anchor, in any configuration.
-        reach = np.where(self.moved_by, self._chain_reach, 0.0)
-        if held is not None:
-            # The held object is rigid with the hand: as far from the hand as it is now.
-            hand = int(m.site_bodyid[self.scene.tcp_site])
-            off = np.linalg.norm(d.geom_xpos[held_geoms] - d.xpos[hand], axis=1)
-            held_reach = self._body_reach[:, hand, None] + off + m.geom_rbound[held_geoms]
-            reach = np.concatenate([reach, held_reach], axis=1)
-        self._reach = reach.max(axis=1)
-        # The obstacles do not move while checking: their world-aligned bounding boxes, and
-        # which (moving geom, obstacle) pairs are not checked.
-        ids = np.flatnonzero(obstacles)
-        rot = d.geom_xmat[ids].reshape(-1, 3, 3)
-        aabb = m.geom_aabb[ids]
-        self._obstacle_centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
-        self._obstacle_half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
-        # Less each moving geom's bounding radius; never for the fingers and the allowed object.
-        self._sphere_offset = (
-            np.where(np.outer(self.finger_geoms[self._moving], allowed_geoms[ids]), np.inf, 0.0)
-            - m.geom_rbound[self._moving][:, None]
+        ).astype(m.geom_conaffinity.dtype)
+        moving_ids = np.flatnonzero(moving)
+        margins = np.zeros(m.ngeom)
+        margins[moving_ids] = margin
+        moving_by = moved_by[:, moving_ids]
+        obstacle_ids = np.flatnonzero(obstacles)
+        return _Mode(
+            contype=contype,
+            conaffinity=conaffinity,
+            margin=margins,
+            bodies=self._body_values(contype, conaffinity, margins),
+            is_mover=self.collidable & movers,
+            moving=moving_ids,
+            moving_by=moving_by,
+            moving_rbound=m.geom_rbound[moving_ids],
+            # The last arm joint that moves each (joints move everything after them).
+            deepest=moving_by.shape[0] - 1 - np.argmax(moving_by[::-1], axis=0),
+            # r_i: how far any point of the robot joint i moves can be from its anchor.
+            reach=np.where(self.moved_by, self._chain_reach, 0.0).max(axis=1),
+            held_geoms=held_geoms,
+            obstacles=obstacle_ids,
+            # Less each moving geom's bounding radius; never the fingers and the allowed object.
+            sphere_offset=np.where(
+                np.outer(self.finger_geoms[moving_ids], allowed_geoms[obstacle_ids]), np.inf, 0.0
+            )
+            - m.geom_rbound[moving_ids][:, None],
         )
 
     def physics_mode(self) -> None:
@@ -183,19 +226,19 @@ class CollisionWorld:
         m.geom_margin[:] = self.physics_margin
         m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = self.physics_body
 
-    def _sync_bodies(self) -> None:
+    def _body_values(self, contype, conaffinity, margin):
         """MuJoCo's broad phase filters body pairs by per-body bits and margins that the
-        compiler derived from the geoms (an OR of their bits, the largest margin): derive them
-        again from the geoms' current values, or pairs within a margin set at run time are
-        never collided."""
+        compiler derived from the geoms (an OR of their bits, the largest margin): they must be
+        derived again from the geoms' values set for checking, or pairs within a margin set at
+        run time are never collided."""
         m = self.scene.model
-        contype = np.zeros(m.nbody, dtype=m.body_contype.dtype)
-        conaffinity = np.zeros(m.nbody, dtype=m.body_conaffinity.dtype)
-        margin = np.zeros(m.nbody)
-        np.bitwise_or.at(contype, m.geom_bodyid, m.geom_contype)
-        np.bitwise_or.at(conaffinity, m.geom_bodyid, m.geom_conaffinity)
-        np.maximum.at(margin, m.geom_bodyid, m.geom_margin)
-        m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = contype, conaffinity, margin
+        body_contype = np.zeros(m.nbody, dtype=m.body_contype.dtype)
+        body_conaffinity = np.zeros(m.nbody, dtype=m.body_conaffinity.dtype)
+        body_margin = np.zeros(m.nbody)
+        np.bitwise_or.at(body_contype, m.geom_bodyid, contype)
+        np.bitwise_or.at(body_conaffinity, m.geom_bodyid, conaffinity)
+        np.maximum.at(body_margin, m.geom_bodyid, margin)
+        return body_contype, body_conaffinity, body_margin
 
     def speed(self, dq: np.ndarray) -> float:
         """The fastest any point of a moving geom moves per unit of f when the arm moves along

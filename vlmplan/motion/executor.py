@@ -278,21 +278,23 @@ class MotionExecutor:
 
     def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
         """IK above each pose (seeded from q0), then at levels down to the pose every
-        VERTICAL_STEP, all in one batch seeded from the candidate's above solution, so the
-        hand moves on a straight vertical line between the levels."""
+        VERTICAL_STEP, all in one batch seeded from the candidate's above solution moved
+        along its vertical (``PandaKinematics.vertical_seeds``), so the hand moves on a
+        straight vertical line between the levels."""
         found = self._above_solutions(low_poses, q0, xyz)
         if not found:
             return []
         targets, seeds, owners = [], [], []
-        for i, q_above in found:
+        top_z = float(self._above_z_used)
+        along = self.kin.vertical_rates(np.stack([q for _, q in found]))
+        for (i, q_above), rate in zip(found, along, strict=True):
             pose = low_poses[i]
-            top_z = float(self._above_z_used)
             n = max(2, math.ceil((top_z - pose[2, 3]) / VERTICAL_STEP) + 1)
             for z in np.linspace(pose[2, 3], top_z, n):
                 level = pose.copy()
                 level[2, 3] = z
                 targets.append(level)
-                seeds.append(q_above)
+                seeds.append(np.clip(q_above + rate * (z - top_z), self.kin.lower, self.kin.upper))
                 owners.append(i)
         sol = self.kin.solve(np.stack(targets), np.stack(seeds))
         owners_arr = np.asarray(owners)

@@ -166,6 +166,17 @@ class PandaKinematics:
             seeds[:, -1] += rest / wrist
         return np.clip(seeds, self.lower, self.upper)
 
+    def vertical_rates(self, q: np.ndarray, damping: float = 0.01) -> np.ndarray:
+        """For each configuration (B, 7), the joint rates that move the TCP straight up at 1 m
+        per unit with its orientation kept (damped least squares on the Jacobian): a first
+        guess for the levels of a vertical move."""
+        _, jac = self.fast.fk_jacobian(np.atleast_2d(q))
+        twist = np.zeros(6)
+        twist[:3] = self.base_rot.T @ np.array([0.0, 0.0, 1.0])  # world up, in the base frame
+        jt = jac.transpose(0, 2, 1)
+        rhs = np.broadcast_to(twist, (len(jac), 6))[..., None]
+        return (jt @ np.linalg.solve(jac @ jt + damping**2 * np.eye(6), rhs))[..., 0]
+
     def solve_with_restarts(
         self,
         targets_world: np.ndarray,
@@ -218,9 +229,7 @@ def _single_threaded_blas() -> None:
     """The motion stack's linear algebra is on 3x3 to 7x7 matrices, where a second BLAS thread
     only costs (OpenBLAS's threads spin: the motion benchmark ran 30 % slower with them). One
     thread for the process, unless the user chose a count (OPENBLAS/OMP/MKL_NUM_THREADS)."""
-    if any(
-        v in os.environ for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-    ):
+    if any(v in os.environ for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")):
         return
     from threadpoolctl import threadpool_limits
 
