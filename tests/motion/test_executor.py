@@ -172,7 +172,7 @@ def test_motion_stack_failures_are_not_rejections(monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(ex.kin, "solve_with_restarts", broken)
+    monkeypatch.setattr(ex.kin, "solve", broken)
     state = scene.state_bytes()
     outcome = ex.pick("red_box")
     assert outcome.system_error and not outcome.success
@@ -214,3 +214,64 @@ def test_execute_checks_the_action_shape():
         "unknown parameter z"
         in ex.execute("place", ["red_box"], {"x": -0.2, "y": -0.3, "theta": 0, "z": 1}).feedback
     )
+
+
+def test_candidates_left_by_the_quick_ik_pass_are_tried_when_the_others_fail(monkeypatch):
+    """With a first IK pass too short for most candidates, a pick whose every motion fails
+    still tries every candidate that full IK reaches, the late ones solved only after the
+    quick ones failed."""
+    from vlmplan.motion import executor as executor_module
+    from vlmplan.motion.executor import Rejected
+
+    task = get_task("cube_easy")
+    scene = Scene(task)
+    ex = MotionExecutor(scene)
+    _reset(scene, ex)
+    events: list[str] = []
+    solve, turned_seeds = ex.kin.solve, ex.kin.turned_seeds
+    pose = scene.object_pose("red_box")
+    yaws = ex._grasp_yaws("red_box", pose.yaw)
+    from vlmplan.motion.executor import TRAVEL_Z
+    from vlmplan.motion.kinematics import top_down_pose
+
+    above = np.stack([top_down_pose(np.array([*pose.pos[:2], TRAVEL_Z]), y) for y in yaws])
+    seeds = turned_seeds(above, scene.arm_q())
+    reachable = int(solve(above, seeds).ok.sum())
+    # A first pass that solves some candidates but not all of those full IK reaches.
+    quick = next(k for k in range(1, 60) if solve(above, seeds, max_iter=k).ok.sum() > 0)
+    assert solve(above, seeds, max_iter=quick).ok.sum() < reachable
+    monkeypatch.setattr(executor_module, "QUICK_IK_ITERATIONS", quick)
+
+    def recording_seeds(targets, q):  # the quick pass, then the late solve, seed this way
+        events.append("seeds")
+        return turned_seeds(targets, q)
+
+    def failing_motion(self, obj, q0, vertical, *args):
+        events.append("motion")
+        raise Rejected("collision between the gripper and the table while testing")
+
+    monkeypatch.setattr(ex.kin, "turned_seeds", recording_seeds)
+    monkeypatch.setattr(MotionExecutor, "_pick_motion", failing_motion)
+    outcome = ex.pick("red_box")
+    assert not outcome.success and "while testing" in outcome.feedback
+    assert events[0] == "seeds" and events.count("seeds") == 2
+    late = events.index("seeds", 1)
+    assert 1 < late < len(events) - 1  # quick candidates first, then the late ones
+    assert events.count("motion") == reachable
+
+
+def test_late_candidates_are_not_computed_while_a_quick_one_succeeds():
+    from vlmplan.motion.executor import _Candidates
+
+    calls = []
+
+    def more():
+        calls.append(1)
+        return ["late"]
+
+    candidates = _Candidates(["a", "b"], more).map(str.upper)
+    assert bool(candidates) and not calls
+    assert next(iter(candidates)) == "A" and not calls
+    assert list(candidates) == ["A", "B", "LATE"] and calls == [1]
+    assert list(candidates) == ["A", "B", "LATE"] and calls == [1]  # computed once
+    assert not _Candidates([], lambda: []) and list(_Candidates([], lambda: ["x"])) == ["x"]

@@ -38,6 +38,7 @@ SWEEP_STEP = 0.008  # m: no point of the movers moves further between two collis
 CLEAR_MARGIN = 0.02  # m: ...unless it is further than that from everything (MuJoCo's margin)
 VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
 VERTICAL_TOL = 0.004  # m the hand may stray from the vertical line between levels
+QUICK_IK_ITERATIONS = 6  # a first IK pass for the above poses (see _above_solutions)
 GRIPPER_ACTUATION_S = 0.5  # robot time to close or open the gripper
 SETTLE_MAX_STEPS = 300
 SETTLE_MIN_STEPS = 20
@@ -110,6 +111,36 @@ def _fmt(v: float) -> str:
     return f"{v:.3f}"
 
 
+class _Candidates:
+    """Motion candidates best first: ``first``, then, only if asked for after those (they all
+    failed), the ones ``more`` computes."""
+
+    def __init__(self, first: list, more=None, convert=None) -> None:
+        self.first, self._more, self._convert = first, more, convert or (lambda c: c)
+        self._rest: list | None = None if more is not None else []
+
+    def map(self, convert) -> _Candidates:
+        inner = self._convert
+        mapped = _Candidates(self.first, self._more, lambda c: convert(inner(c)))
+        mapped._rest = self._rest
+        return mapped
+
+    def _late(self) -> list:
+        if self._rest is None:
+            assert self._more is not None
+            self._rest = self._more()
+        return self._rest
+
+    def __bool__(self) -> bool:
+        return bool(self.first) or bool(self._late())
+
+    def __iter__(self):
+        for c in self.first:
+            yield self._convert(c)
+        for c in self._late():
+            yield self._convert(c)
+
+
 class Rejected(Exception):
     """Internal: the action cannot be done; the message is the planner's feedback."""
 
@@ -144,6 +175,7 @@ class MotionExecutor:
             )
         ]
         self._quat = np.empty(4)
+        self._above_z_used = TRAVEL_Z  # the height of the last above poses solved
         self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
         self._frozen_dadr = np.concatenate([scene.arm_dadr, scene.finger_dadr])
 
@@ -274,18 +306,29 @@ class MotionExecutor:
         """For each yaw that IK reaches: the vertical path from the grasp pose up to the travel
         height, as joint waypoints (bottom first), best candidate first."""
         poses = [top_down_pose(xyz, yaw) for yaw in yaws]
-        return [(yaws[i], path) for i, path in self._vertical_paths(poses, q0, xyz)]
+        return self._vertical_paths(poses, q0, xyz).map(lambda c: (yaws[c[0]], c[1]))
 
     def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
         """IK above each pose (seeded from q0), then at levels down to the pose every
         VERTICAL_STEP, all in one batch seeded from the candidate's above solution moved
         along its vertical (``PandaKinematics.vertical_seeds``), so the hand moves on a
         straight vertical line between the levels."""
-        found = self._above_solutions(low_poses, q0, xyz)
-        if not found:
-            return []
-        targets, seeds, owners = [], [], []
+        found, rest = self._above_solutions(low_poses, q0, xyz)
         top_z = float(self._above_z_used)
+        first = self._levels(low_poses, found, q0, top_z) if found else []
+        if rest is None:
+            return _Candidates(first)
+
+        def more() -> list:
+            self._above_z_used = top_z
+            late = rest()
+            return self._levels(low_poses, late, q0, top_z) if late else []
+
+        return _Candidates(first, more)
+
+    def _levels(self, low_poses, found, q0: np.ndarray, top_z: float) -> list:
+        """The vertical paths of the candidates ``found`` (index, above solution), best first."""
+        targets, seeds, owners = [], [], []
         along = self.kin.vertical_rates(np.stack([q for _, q in found]))
         for (i, q_above), rate in zip(found, along, strict=True):
             pose = low_poses[i]
@@ -362,10 +405,14 @@ class MotionExecutor:
             path = np.insert(path, bad + 1, sol.q, axis=0)
         return None
 
-    def _above_solutions(
-        self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray
-    ) -> list[tuple[int, np.ndarray]]:
-        """IK above each pose, at the travel height, or just above the pose where that fails."""
+    def _above_solutions(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+        """IK above each pose, at the travel height, or just above the pose where that fails:
+        the solutions found, and where some rows are still unsolved, a function that solves
+        them (``None`` otherwise).
+
+        A first pass gives each row QUICK_IK_ITERATIONS from its turned seed: most candidates
+        converge by then, and the others (often a twin the wrist cannot turn to) would hold the
+        whole batch to the stall limit. They are solved only if every quick candidate fails."""
         heights = (max(TRAVEL_Z, xyz[2] + APPROACH_CLEARANCE), xyz[2] + APPROACH_CLEARANCE)
         for z in heights:
             targets = []
@@ -373,14 +420,29 @@ class MotionExecutor:
                 above = pose.copy()
                 above[2, 3] = z
                 targets.append(above)
-            sol = self.kin.solve_with_restarts(
-                np.stack(targets), q0, rng_seed=_target_seed(xyz), turn=True
+            stacked = np.stack(targets)
+            quick = self.kin.solve(
+                stacked, self.kin.turned_seeds(stacked, q0), max_iter=QUICK_IK_ITERATIONS
             )
+            if quick.ok.any():
+                self._above_z_used = z
+                pending = np.flatnonzero(~quick.ok)
+
+                def rest(pending=pending, stacked=stacked) -> list[tuple[int, np.ndarray]]:
+                    sol = self.kin.solve(
+                        stacked[pending], self.kin.turned_seeds(stacked[pending], q0)
+                    )
+                    return [(int(i), sol.q[k]) for k, i in enumerate(pending) if sol.ok[k]]
+
+                found = [(i, quick.q[i]) for i in range(len(low_poses)) if quick.ok[i]]
+                return found, (rest if pending.size else None)
+            sol = self.kin.solve_with_restarts(stacked, q0, rng_seed=_target_seed(xyz), turn=True)
             found = [(i, sol.q[i]) for i in range(len(low_poses)) if sol.ok[i]]
             if found:
                 self._above_z_used = z
-                return found
-        return []
+                return found, None
+        self._above_z_used = heights[-1]
+        return [], None
 
     def _pick_motion(self, obj, q0, vertical, half_open, suction) -> _Plan:
         scene = self.scene
@@ -529,7 +591,7 @@ class MotionExecutor:
 
     def _release_candidates(self, candidates, q0: np.ndarray):
         found = self._vertical_paths([tcp for _, tcp in candidates], q0, candidates[0][1][:3, 3])
-        return [(candidates[i][0], path) for i, path in found]
+        return found.map(lambda c: (candidates[c[0]][0], c[1]))
 
     def _place_motion(self, obj, q0, vertical, obj_target, x, y) -> _Plan:
         scene = self.scene
