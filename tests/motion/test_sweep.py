@@ -168,3 +168,32 @@ def test_no_sweep_step_passes_over_a_contact(monkeypatch):
         for action in search.plan(ex, []).actions[:4]:
             assert ex.execute(action.name, action.objects, action.params).success
     assert checked["steps"] > 300 and checked["close"] > 30  # far and near steps were seen
+
+
+def test_settling_keeps_every_contact_but_the_robots_with_itself(scene):
+    """settle_mode drops only robot-robot pairs (the robot is held still while an object
+    settles): every other pair collides exactly as under the model's own bits, body-level
+    filters included."""
+    world = CollisionWorld(scene)
+    m = scene.model
+
+    def pairs():
+        ct, ca = m.geom_contype.copy(), m.geom_conaffinity.copy()
+        bct, bca = m.body_contype.copy(), m.body_conaffinity.copy()
+        body = m.geom_bodyid
+        geom_ok = ((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])) != 0
+        body_ok = (
+            (bct[body][:, None] & bca[body][None, :]) | (bca[body][:, None] & bct[body][None, :])
+        ) != 0
+        return geom_ok & body_ok
+
+    world.physics_mode()
+    physics = pairs()
+    world.settle_mode()
+    settle = pairs()
+    world.physics_mode()
+    robot = world.robot_geoms
+    both = np.outer(robot, robot)
+    assert physics[both].any() and not settle[both].any()
+    assert np.array_equal(settle[~both], physics[~both])
+    assert np.array_equal(pairs(), physics)  # physics_mode puts the model's bits back

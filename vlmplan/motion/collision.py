@@ -116,6 +116,7 @@ class CollisionWorld:
         self._deepest = np.zeros(0, dtype=int)
         self._reach = np.zeros(len(arm_joints))
         self._modes: dict[tuple[str | None, str | None, float], _Mode] = {}
+        self._settle: tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
         # Configuration-independent bounds by the triangle inequality along the chain: from
         # joint i's anchor to each body's origin, and to any point of each geom.
         self._body_reach = np.zeros((len(arm_joints), m.nbody))
@@ -225,6 +226,26 @@ class CollisionWorld:
         m.geom_conaffinity[:] = self.physics_conaffinity
         m.geom_margin[:] = self.physics_margin
         m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = self.physics_body
+
+    def settle_mode(self) -> None:
+        """The model's own contact bits, less the robot's collisions with itself: while a
+        released object settles the robot is held still, so its self-contacts (mesh pairs
+        between neighbouring links, about half of each physics step's collision time) cannot
+        change what the objects do; it still collides with everything else. Robot geoms that
+        collide get contype 4, which no geom's conaffinity has, and keep their conaffinity."""
+        m = self.scene.model
+        if self._settle is None:
+            contype = self.physics_contype.copy()
+            contype[self.robot_geoms & (contype != 0)] = 4
+            self._settle = (
+                contype,
+                self._body_values(contype, self.physics_conaffinity, self.physics_margin),
+            )
+        contype, bodies = self._settle
+        m.geom_contype[:] = contype
+        m.geom_conaffinity[:] = self.physics_conaffinity
+        m.geom_margin[:] = self.physics_margin
+        m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = bodies
 
     def _body_values(self, contype, conaffinity, margin):
         """MuJoCo's broad phase filters body pairs by per-body bits and margins that the

@@ -618,7 +618,7 @@ class MotionExecutor:
         """Let the released object come to rest under physics, with the robot held still."""
         scene = self.scene
         m, d = scene.model, scene.data
-        self.world.physics_mode()
+        self.world.settle_mode()
         before = {name: np.array(scene.object_pose(name).pos) for name in scene.task.object_names}
         tilt0 = scene.object_pose(obj).tilt
         frozen_q = d.qpos[self._frozen_qadr].copy()
@@ -644,6 +644,7 @@ class MotionExecutor:
                     )
                 if speed < SETTLE_SPEED:
                     break
+        self.world.physics_mode()
         if not np.all(np.isfinite(d.qpos)):
             raise MotionStackError(
                 "the simulation became unstable (non-finite state) after a release"
