@@ -309,8 +309,8 @@ class CollisionWorld:
 
     def probe(self, near: bool = False) -> tuple[float, Collision | None]:
         """In check mode, at the current kinematics: a lower bound on the distance between the
-        movers and the obstacles, and the deepest penetration beyond PENETRATION_TOL, if any,
-        as ``first_collision`` reports it.
+        movers and the obstacles, and the deepest penetration beyond PENETRATION_TOL, if any
+        (as ``penetration`` reports it).
 
         First the bounding spheres against the obstacles' boxes; where that bound is below the
         margin, one ``mj_collision`` with the margin: MuJoCo reports every pair closer than
@@ -361,14 +361,10 @@ class CollisionWorld:
         outside = np.maximum(np.abs(local) - m.geom_size[boxes], 0.0)
         return np.sqrt((outside * outside).sum(axis=1)) - m.geom_rbound[spheres]
 
-    def first_collision(self) -> Collision | None:
-        """Collide the current configuration (positions already set) and report the deepest
-        mover-obstacle penetration (in check mode without margins)."""
-        mujoco.mj_kinematics(self.scene.model, self.scene.data)
-        return self.penetration()
-
     def penetration(self) -> Collision | None:
-        """``first_collision`` at the current kinematics (``mj_kinematics`` already run)."""
+        """The deepest mover-obstacle penetration beyond PENETRATION_TOL at the current
+        kinematics, by a collision with the contact settings as they are (``probe`` calls it
+        with the margins off)."""
         m, d = self.scene.model, self.scene.data
         mujoco.mj_collision(m, d)
         n = d.ncon
