@@ -161,19 +161,6 @@ class MotionExecutor:
         self.grip: _Grip | None = None
         self.film_fps = 0.0  # > 0: keep each executed action's motion as frames
         self.last_frames: list[np.ndarray] = []
-        m = scene.model
-        self._joint_ids = [
-            m.joint(n).id
-            for n in (
-                "robot0_joint1",
-                "robot0_joint2",
-                "robot0_joint3",
-                "robot0_joint4",
-                "robot0_joint5",
-                "robot0_joint6",
-                "robot0_joint7",
-            )
-        ]
         self._quat = np.empty(4)
         self._above_z_used = TRAVEL_Z  # the height of the last above poses solved
         self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
@@ -311,7 +298,7 @@ class MotionExecutor:
     def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
         """IK above each pose (seeded from q0), then at levels down to the pose every
         VERTICAL_STEP, all in one batch seeded from the candidate's above solution moved
-        along its vertical (``PandaKinematics.vertical_seeds``), so the hand moves on a
+        along its vertical (``PandaKinematics.vertical_rates``), so the hand moves on a
         straight vertical line between the levels."""
         found, rest = self._above_solutions(low_poses, q0, xyz)
         top_z = float(self._above_z_used)
