@@ -190,7 +190,7 @@ def test_unstable_simulation_is_reported_as_a_stack_failure(monkeypatch):
 
     def glitch(m, d):
         real_step(m, d)
-        d.qvel[scene.obj_dadr["blue_box"]] = 50.0  # an object launched by the solver
+        d.qvel[scene.obj_dadr["red_box"]] = 50.0  # the released object launched by the solver
 
     monkeypatch.setattr(mujoco, "mj_step", glitch)
     basket = task.receptacle("basket")

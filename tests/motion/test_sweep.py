@@ -170,10 +170,10 @@ def test_no_sweep_step_passes_over_a_contact(monkeypatch):
     assert checked["steps"] > 300 and checked["close"] > 30  # far and near steps were seen
 
 
-def test_settling_keeps_every_contact_but_the_robots_with_itself(scene):
-    """settle_mode drops only robot-robot pairs (the robot is held still while an object
-    settles): every other pair collides exactly as under the model's own bits, body-level
-    filters included."""
+def test_settling_collides_exactly_the_pairs_with_a_settling_object(scene):
+    """settle_mode keeps, of the model's own contact pairs, exactly those with a geom of a
+    settling (active) object, body-level filters included: the robot and the held-still
+    objects collide with the settling ones but not with each other or the table."""
     world = CollisionWorld(scene)
     m = scene.model
 
@@ -189,11 +189,38 @@ def test_settling_keeps_every_contact_but_the_robots_with_itself(scene):
 
     world.physics_mode()
     physics = pairs()
-    world.settle_mode()
+    active = ["tomato_soup_can", "lemon"]
+    world.settle_mode(active)
     settle = pairs()
     world.physics_mode()
-    robot = world.robot_geoms
-    both = np.outer(robot, robot)
-    assert physics[both].any() and not settle[both].any()
-    assert np.array_equal(settle[~both], physics[~both])
+    settling = world.object_geoms["tomato_soup_can"] | world.object_geoms["lemon"]
+    with_active = settling[:, None] | settling[None, :]
+    assert physics[with_active].any() and physics[~with_active].any()
+    assert np.array_equal(settle, physics & with_active)
+    assert settle[np.outer(settling, world.robot_geoms)].any()  # the robot still collides
     assert np.array_equal(pairs(), physics)  # physics_mode puts the model's bits back
+
+
+def test_settling_objects_are_the_released_ones_reach_and_its_neighbours():
+    """The objects simulated while one settles: those its bounding sphere could reach, then
+    those near one of them; an object far from all of them is held still."""
+    task = get_task("cube_easy")
+    scene = Scene(task)
+    ex = MotionExecutor(scene)
+    scene.reset(initial_condition(task, 0).as_dict())
+    names = task.object_names
+    spacing = 0.3
+    for k, name in enumerate(names):  # a row along y, far apart
+        scene.set_object_pose(
+            name, np.array([0.5, -0.6 + spacing * k, 0.9]), np.array([1, 0, 0, 0])
+        )
+    assert ex._settling_objects(names[0]) == [names[0]]
+    # The second object within reach of the first, the third touching the second.
+    reach = 2 * ex._object_radius[names[0]] + 0.02
+    at = lambda k: np.array(scene.object_pose(names[k]).pos)  # noqa: E731
+    scene.set_object_pose(names[1], at(0) + [0, reach, 0], np.array([1, 0, 0, 0]))
+    gap = ex._object_radius[names[1]] + ex._object_radius[names[2]] + 0.02
+    scene.set_object_pose(names[2], at(1) + [0, gap, 0], np.array([1, 0, 0, 0]))
+    assert ex._settling_objects(names[0]) == list(names[:3])
+    scene.set_object_pose(names[2], at(1) + [0, gap + 0.02, 0], np.array([1, 0, 0, 0]))
+    assert ex._settling_objects(names[0]) == list(names[:2])

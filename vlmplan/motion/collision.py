@@ -13,6 +13,7 @@ so that a check may come as far on as the clearance allows (``docs/motion.md``).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import mujoco
@@ -116,7 +117,7 @@ class CollisionWorld:
         self._deepest = np.zeros(0, dtype=int)
         self._reach = np.zeros(len(arm_joints))
         self._modes: dict[tuple[str | None, str | None, float], _Mode] = {}
-        self._settle: tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self._settle: dict[frozenset[str], tuple] = {}
         # Configuration-independent bounds by the triangle inequality along the chain: from
         # joint i's anchor to each body's origin, and to any point of each geom.
         self._body_reach = np.zeros((len(arm_joints), m.nbody))
@@ -227,23 +228,35 @@ class CollisionWorld:
         m.geom_margin[:] = self.physics_margin
         m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = self.physics_body
 
-    def settle_mode(self) -> None:
-        """The model's own contact bits, less the robot's collisions with itself: while a
-        released object settles the robot is held still, so its self-contacts (mesh pairs
-        between neighbouring links, about half of each physics step's collision time) cannot
-        change what the objects do; it still collides with everything else. Robot geoms that
-        collide get contype 4, which no geom's conaffinity has, and keep their conaffinity."""
+    def settle_mode(self, active: Iterable[str]) -> None:
+        """Contact bits for settling a released object: only the ``active`` objects (the
+        released one and those it could reach, ``MotionExecutor._settle``) collide, with each
+        other, the table and receptacles, the robot and the other objects; the robot and the
+        other objects are held still, so their contacts with each other or with the table
+        cannot change what the active objects do. Static geoms get contype 1, active objects
+        contype 1 and conaffinity 1|2, robot and held-still objects contype 2; no other
+        conaffinity is set, so only pairs with an active object collide."""
         m = self.scene.model
-        if self._settle is None:
-            contype = self.physics_contype.copy()
-            contype[self.robot_geoms & (contype != 0)] = 4
-            self._settle = (
+        key = frozenset(active)
+        cached = self._settle.get(key)
+        if cached is None:
+            moving = np.zeros(m.ngeom, dtype=bool)
+            for name in key:
+                moving |= self.object_geoms[name]
+            objects = np.any(list(self.object_geoms.values()), axis=0)
+            held_still = self.robot_geoms | objects
+            contype = np.where(self.collidable, np.where(held_still & ~moving, 2, 1), 0)
+            conaffinity = np.where(self.collidable & moving, 3, 0)
+            contype = contype.astype(m.geom_contype.dtype)
+            conaffinity = conaffinity.astype(m.geom_conaffinity.dtype)
+            cached = self._settle[key] = (
                 contype,
-                self._body_values(contype, self.physics_conaffinity, self.physics_margin),
+                conaffinity,
+                self._body_values(contype, conaffinity, self.physics_margin),
             )
-        contype, bodies = self._settle
+        contype, conaffinity, bodies = cached
         m.geom_contype[:] = contype
-        m.geom_conaffinity[:] = self.physics_conaffinity
+        m.geom_conaffinity[:] = conaffinity
         m.geom_margin[:] = self.physics_margin
         m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = bodies
 

@@ -43,6 +43,7 @@ GRIPPER_ACTUATION_S = 0.5  # robot time to close or open the gripper
 SETTLE_MAX_STEPS = 300
 SETTLE_MIN_STEPS = 20
 SETTLE_SPEED = 0.01  # m/s: everything below this counts as at rest
+SETTLE_PUSH_REACH = 0.03  # m: objects closer than this to a settling one settle too
 SLIDE_TOL = 0.02  # m a released object may move while settling
 TIP_TOL = 0.35  # rad of extra tilt while settling
 PUSH_TOL = 0.01  # m another object may be moved by a release
@@ -165,6 +166,10 @@ class MotionExecutor:
         self._above_z_used = TRAVEL_Z  # the height of the last above poses solved
         self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
         self._frozen_dadr = np.concatenate([scene.arm_dadr, scene.finger_dadr])
+        # Bounding radius of each object about its origin (for ``_settling_objects``).
+        self._object_radius = {
+            o.name: float(np.linalg.norm(o.hull_points(), axis=1).max()) for o in scene.task.objects
+        }
 
     def reset(self) -> None:
         """Forget the grip; call after ``scene.reset``."""
@@ -602,25 +607,33 @@ class MotionExecutor:
         return plan
 
     def _settle(self, obj: str, obj_target: np.ndarray, x: float, y: float) -> None:
-        """Let the released object come to rest under physics, with the robot held still."""
+        """Let the released object come to rest under physics, with the robot and the objects
+        it cannot reach (``_settling_objects``) held still."""
         scene = self.scene
         m, d = scene.model, scene.data
-        self.world.settle_mode()
+        active = self._settling_objects(obj)
+        self.world.settle_mode(active)
         before = {name: np.array(scene.object_pose(name).pos) for name in scene.task.object_names}
         tilt0 = scene.object_pose(obj).tilt
-        frozen_q = d.qpos[self._frozen_qadr].copy()
+        still = [n for n in scene.task.object_names if n not in active]
+        frozen_qadr = np.concatenate(
+            [self._frozen_qadr, *(np.arange(7) + scene.obj_qadr[n] for n in still)]
+        )
+        frozen_dadr = np.concatenate(
+            [self._frozen_dadr, *(np.arange(6) + scene.obj_dadr[n] for n in still)]
+        )
+        linear = np.array([scene.obj_dadr[n] + k for n in active for k in range(3)])
+        frozen_q = d.qpos[frozen_qadr].copy()
         d.qvel[:] = 0.0
         d.qacc_warmstart[:] = 0.0
         mujoco.mj_forward(m, d)
         for step in range(SETTLE_MAX_STEPS):
             mujoco.mj_step(m, d)
-            d.qpos[self._frozen_qadr] = frozen_q
-            d.qvel[self._frozen_dadr] = 0.0
+            d.qpos[frozen_qadr] = frozen_q
+            d.qvel[frozen_dadr] = 0.0
             if step >= SETTLE_MIN_STEPS and step % 5 == 0:
-                speed = max(
-                    float(np.linalg.norm(d.qvel[scene.obj_dadr[n] : scene.obj_dadr[n] + 3]))
-                    for n in before
-                )
+                v = d.qvel[linear].reshape(-1, 3)
+                speed = float(np.sqrt((v * v).sum(axis=1)).max())
                 if not math.isfinite(speed):
                     raise MotionStackError(
                         "the simulation became unstable (non-finite velocities) after a release"
@@ -652,6 +665,40 @@ class MotionExecutor:
                 and float(np.linalg.norm(np.asarray(scene.object_pose(name).pos) - pos)) > PUSH_TOL
             ):
                 raise Rejected(f"placing {obj} at ({_fmt(x)}, {_fmt(y)}) would push {name}")
+
+    def _settling_objects(self, obj: str) -> list[str]:
+        """The released object and every object that could be touched while it settles: those
+        its bounding sphere could reach if it slid SLIDE_TOL and fell over (its centre moves
+        at most its radius more), then, in turn, those within SETTLE_PUSH_REACH of one already
+        in (a pushed neighbour moves at most PUSH_TOL before the place is rejected). The others
+        are held still while it settles, like the robot."""
+        scene = self.scene
+        names = scene.task.object_names
+        centre = {n: np.array(scene.object_pose(n).pos) for n in names}
+        radius = self._object_radius
+        reach = 2.0 * radius[obj] + SLIDE_TOL + SETTLE_PUSH_REACH
+        active = [obj]
+        rest = [
+            n
+            for n in names
+            if n != obj and float(np.linalg.norm(centre[n] - centre[obj])) - radius[n] >= reach
+        ]
+        active += [n for n in names if n != obj and n not in rest]
+        grown = True
+        while grown:
+            near = [
+                n
+                for n in rest
+                if any(
+                    float(np.linalg.norm(centre[n] - centre[a])) - radius[n] - radius[a]
+                    < SETTLE_PUSH_REACH
+                    for a in active[1:]
+                )
+            ]
+            grown = bool(near)
+            active += near
+            rest = [n for n in rest if n not in near]
+        return active
 
     # -- animation ---------------------------------------------------------------------------
     def _film(self, plan: _Plan) -> None:
