@@ -169,8 +169,12 @@ class CollisionWorld:
         ids = mode.obstacles
         rot = d.geom_xmat[ids].reshape(-1, 3, 3)
         aabb = m.geom_aabb[ids]
-        self._obstacle_centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
-        self._obstacle_half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
+        # Coordinates first, (3, 1, obstacles): NumPy's loops then run along the obstacles.
+        centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
+        half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
+        self._obstacle_centre = np.ascontiguousarray(centre.T[:, None, :])
+        self._obstacle_half = np.ascontiguousarray(half.T[:, None, :])
+        self._gap = np.empty((3, len(mode.moving), len(ids)))
 
     def _mode(self, held: str | None, allowed: str | None, margin: float) -> _Mode:
         """What ``check_mode`` sets, for one held object, allowed object and margin."""
@@ -282,15 +286,15 @@ class CollisionWorld:
         joint i's axis, a_i its anchor): at the geom's centre c this is exact, and p is within
         the geom's bounding radius rho of c, so |p'| <= |c'| + rho |sum_i dq_i w_i|."""
         d = self.scene.data
-        centres = d.geom_xpos[self._moving]
-        anchors = d.xanchor[self._joint_rows]
-        w = d.xaxis[self._joint_rows] * dq[:, None]
+        # Coordinates first, (3, n): each operation then runs along the joints or geoms.
+        centres = d.geom_xpos.take(self._moving, axis=0).T
+        anchors = d.xanchor[self._joint_rows].T
+        w = (d.xaxis[self._joint_rows] * dq[:, None]).T
         # Joints 1..k move a geom: prefix sums give its angular velocity and sum_i w_i x a_i.
-        omega = np.cumsum(w, axis=0)[self._deepest]
-        v_centre = _cross(omega, centres) - np.cumsum(_cross(w, anchors), axis=0)[self._deepest]
-        speed = np.sqrt(np.einsum("ij,ij->i", v_centre, v_centre))
-        speed += self._moving_rbound * np.sqrt(np.einsum("ij,ij->i", omega, omega))
-        return float(speed.max(initial=0.0))
+        omega = w.cumsum(1).take(self._deepest, axis=1)
+        v_centre = _cross(omega, centres)
+        v_centre -= _cross(w, anchors).cumsum(1).take(self._deepest, axis=1)
+        return float((_norms(v_centre) + self._moving_rbound * _norms(omega)).max(initial=0.0))
 
     def accel(self, dq: np.ndarray) -> float:
         """A bound, valid in every configuration, on the acceleration per unit of f squared of
@@ -312,11 +316,18 @@ class CollisionWorld:
     def _sphere_clearance(self) -> float:
         """A lower bound on the distance between the moving geoms and the obstacles: each
         moving geom's bounding sphere against each obstacle's world-aligned bounding box."""
-        gap = self.scene.data.geom_xpos[self._moving][:, None, :] - self._obstacle_centre
+        gap = np.subtract(
+            self.scene.data.geom_xpos[self._moving].T[:, :, None],
+            self._obstacle_centre,
+            out=self._gap,
+        )
         np.abs(gap, out=gap)
         gap -= self._obstacle_half
         np.maximum(gap, 0.0, out=gap)
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", gap, gap))
+        gap *= gap
+        dist = gap[0] + gap[1]
+        dist += gap[2]
+        np.sqrt(dist, out=dist)
         dist += self._sphere_offset
         return float(dist.min(initial=np.inf))
 
@@ -392,10 +403,19 @@ class CollisionWorld:
         return Collision(self.geom_label[mover], self.geom_label[obstacle], float(-dist[k]))
 
 
+def _norms(v: np.ndarray) -> np.ndarray:
+    """The lengths of the columns of a (3, n) array."""
+    sq = v * v
+    out = sq[0] + sq[1]
+    out += sq[2]
+    return np.sqrt(out, out=out)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (n, 3) arrays (``np.cross`` costs more on small arrays)."""
-    out = np.empty(a.shape)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    """Column-wise cross products of (3, n) arrays, in five NumPy operations (``np.cross``
+    costs more on small arrays): rows 1, 2, 0 and 2, 0, 1 are views of each array extended
+    by its first two rows."""
+    a2, b2 = np.concatenate((a, a[:2])), np.concatenate((b, b[:2]))
+    out = a2[1:4] * b2[2:5]
+    out -= a2[2:5] * b2[1:4]
     return out

@@ -26,6 +26,9 @@ from vlmplan.tasks.scene import (
 POS_TOL = 5e-4  # m (the tests ask IK and MuJoCo to agree within 1 mm)
 ROT_TOL = 4e-3  # rad (and 0.01 rad)
 NULL_GAIN = 0.2
+# vee(X - X^T) / 2 of a 3x3 X: entries (2, 1), (0, 2), (1, 0) less their transposes.
+_VEE_ROW = np.array([2, 0, 1])
+_VEE_COL = np.array([1, 2, 0])
 
 
 @dataclass(frozen=True)
@@ -108,32 +111,37 @@ class PandaKinematics:
         history: list[np.ndarray] = []
         pos_err = rot_err = done = None
         err = np.empty((q.shape[0], 6, 2))
+        task_err = err[:, :, 0]  # a view: written in place each iteration
+        low, high = self.lower + 1e-9, self.upper - 1e-9
         for it in range(max_iter):
             pose, jac = self.fast.fk_jacobian(q)
-            e_pos = t_pos - pose[:, :3, 3]
-            # sum_i r_i x t_i over the columns of the two rotations, as vee(T R^T - R T^T).
+            task_err[:, :3] = t_pos - pose[:, :3, 3]
+            # sum_i r_i x t_i over the columns of the two rotations, as vee(T R^T - R T^T) / 2.
             x = t_rot @ pose[:, :3, :3].transpose(0, 2, 1)
-            e_rot = 0.5 * np.stack(
-                [x[:, 2, 1] - x[:, 1, 2], x[:, 0, 2] - x[:, 2, 0], x[:, 1, 0] - x[:, 0, 1]], axis=1
-            )
-            pos_err = np.sqrt((e_pos * e_pos).sum(axis=1))
-            rot_err = np.sqrt((e_rot * e_rot).sum(axis=1))
+            e_rot = task_err[:, 3:]
+            np.subtract(x[:, _VEE_ROW, _VEE_COL], x[:, _VEE_COL, _VEE_ROW], out=e_rot)
+            e_rot *= 0.5
+            sq = task_err * task_err
+            pos_err = np.sqrt(sq[:, :3].sum(axis=1))
+            rot_err = np.sqrt(sq[:, 3:].sum(axis=1))
             done = (pos_err < POS_TOL) & (rot_err < ROT_TOL)
             score = pos_err + 0.1 * rot_err
             history.append(score)
             stalled = score > 0.9 * history[-5] if it >= 8 else np.zeros_like(done)
             if (done | stalled).all():
                 break
-            err[:, :3, 0], err[:, 3:, 0] = e_pos, e_rot
             dq = self._dls_step(jac, err, eye, seed - q)
             # A joint pinned at a limit and pushed past it drops out of that row's step.
-            blocked = ((q <= self.lower + 1e-9) & (dq < 0)) | ((q >= self.upper - 1e-9) & (dq > 0))
+            blocked = ((q <= low) & (dq < 0)) | ((q >= high) & (dq > 0))
             if blocked.any():
                 free = ~blocked
                 dq = self._dls_step(jac * free[:, None, :], err, eye, (seed - q) * free)
             scale = np.maximum(np.abs(dq).max(axis=1, keepdims=True) / 0.4, 1.0)  # <= 0.4 rad
-            dq = np.where(done[:, None], 0.0, dq / scale)
-            q = np.clip(q + dq, self.lower, self.upper)
+            dq /= scale
+            dq[done] = 0.0
+            q = q + dq
+            np.maximum(q, self.lower, out=q)
+            np.minimum(q, self.upper, out=q)
         assert pos_err is not None and rot_err is not None and done is not None
         return IKResult(q, done, pos_err, rot_err)
 
