@@ -5,8 +5,8 @@ For checking, geoms are split into *movers* (the robot and the held object) and 
 ``mj_collision`` only reports mover-obstacle pairs; physics (settling a released object) puts
 the model's own bits back.
 
-Sweeps advance conservatively: ``probe`` reads a lower bound on the movers' clearance (bounding
-spheres against the obstacles' boxes, then MuJoCo's contacts within a margin), and ``speed``,
+Sweeps advance conservatively: ``probe`` reads a lower bound on the movers' clearance (the
+movers' world-aligned boxes against the obstacles', then MuJoCo's contacts within a margin), and ``speed``,
 ``accel`` and ``travel`` bound how far any point of the movers moves along a joint-space line,
 so that a check may come as far on as the clearance allows (``docs/motion.md``).
 """
@@ -46,7 +46,8 @@ class _Mode:
     reach: np.ndarray
     held_geoms: np.ndarray
     obstacles: np.ndarray
-    sphere_offset: np.ndarray
+    box_offset: np.ndarray
+    moving_aabb: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,8 @@ class CollisionWorld:
         self.margin = margin
         self._is_mover, self._moving, self._moving_by = mode.is_mover, mode.moving, mode.moving_by
         self._moving_rbound, self._deepest = mode.moving_rbound, mode.deepest
-        self._sphere_offset = mode.sphere_offset
+        self._box_offset = mode.box_offset
+        self._moving_aabb = mode.moving_aabb
         self._reach = mode.reach
         if held is not None:
             # The held object is rigid with the hand: as far from the hand as it is now.
@@ -218,11 +220,12 @@ class CollisionWorld:
             reach=np.where(self.moved_by, self._chain_reach, 0.0).max(axis=1),
             held_geoms=held_geoms,
             obstacles=obstacle_ids,
-            # Less each moving geom's bounding radius; never the fingers and the allowed object.
-            sphere_offset=np.where(
+            # Never the fingers and the allowed object (they may touch).
+            box_offset=np.where(
                 np.outer(self.finger_geoms[moving_ids], allowed_geoms[obstacle_ids]), np.inf, 0.0
-            )
-            - m.geom_rbound[moving_ids][:, None],
+            ),
+            # Each moving geom's box in its own frame: centre (n, 3, 1) and half sizes (n, 3).
+            moving_aabb=np.ascontiguousarray(m.geom_aabb[moving_ids]),
         )
 
     def physics_mode(self) -> None:
@@ -313,22 +316,26 @@ class CollisionWorld:
         per unit of f along q + f dq: sum_i |dq_i| r_i."""
         return float(np.abs(dq) @ self._reach)
 
-    def _sphere_clearance(self) -> float:
+    def _box_clearance(self) -> float:
         """A lower bound on the distance between the moving geoms and the obstacles: each
-        moving geom's bounding sphere against each obstacle's world-aligned bounding box."""
-        gap = np.subtract(
-            self.scene.data.geom_xpos[self._moving].T[:, :, None],
-            self._obstacle_centre,
-            out=self._gap,
-        )
+        moving geom's world-aligned bounding box (its own box, turned as it is now) against
+        each obstacle's. Boxes that contain two geoms are no closer than the geoms are."""
+        d = self.scene.data
+        rot = d.geom_xmat.take(self._moving, axis=0).reshape(-1, 3, 3)
+        box = self._moving_aabb
+        centre = (rot @ box[:, :3, None])[:, :, 0]
+        centre += d.geom_xpos.take(self._moving, axis=0)
+        half = (np.abs(rot) @ box[:, 3:, None])[:, :, 0]
+        gap = np.subtract(centre.T[:, :, None], self._obstacle_centre, out=self._gap)
         np.abs(gap, out=gap)
         gap -= self._obstacle_half
+        gap -= half.T[:, :, None]
         np.maximum(gap, 0.0, out=gap)
         gap *= gap
         dist = gap[0] + gap[1]
         dist += gap[2]
         np.sqrt(dist, out=dist)
-        dist += self._sphere_offset
+        dist += self._box_offset
         return float(dist.min(initial=np.inf))
 
     def probe(self, near: bool = False) -> tuple[float, Collision | None]:
@@ -336,17 +343,17 @@ class CollisionWorld:
         movers and the obstacles, and the deepest penetration beyond PENETRATION_TOL, if any
         (as ``penetration`` reports it).
 
-        First the bounding spheres against the obstacles' boxes; where that bound is below the
+        First the movers' world-aligned boxes against the obstacles'; where that bound is below the
         margin, one ``mj_collision`` with the margin: MuJoCo reports every pair closer than
         the margin with its signed distance (the margin where none is). Box-box pairs are the
         exception (MuJoCo's box-box routine reports wrong distances with a margin, too large
         by up to 2 cm in our tests and bogus depths when boxes touch): for them the mover
         box's bounding sphere against the box counts, and where that may touch, the
         penetration is decided by a collision without margins. With ``near`` (the last probe
-        found something within the margin), the spheres are skipped: they would not help."""
+        found something within the margin), the boxes are skipped: they would not help."""
         m, d = self.scene.model, self.scene.data
         if not near:
-            bound = self._sphere_clearance()
+            bound = self._box_clearance()
             if bound >= self.margin:
                 return bound, None
         mujoco.mj_collision(m, d)
