@@ -242,9 +242,9 @@ def test_candidates_left_by_the_quick_ik_pass_are_tried_when_the_others_fail(mon
     assert solve(above, seeds, max_iter=quick).ok.sum() < reachable
     monkeypatch.setattr(executor_module, "QUICK_IK_ITERATIONS", quick)
 
-    def recording_seeds(targets, q):  # the quick pass, then the late solve, seed this way
+    def recording_seeds(targets, q, **kwargs):  # the quick pass, then the late solve
         events.append("seeds")
-        return turned_seeds(targets, q)
+        return turned_seeds(targets, q, **kwargs)
 
     def failing_motion(self, obj, q0, vertical, *args):
         events.append("motion")

@@ -38,7 +38,8 @@ SWEEP_STEP = 0.008  # m: no point of the movers moves further between two collis
 CLEAR_MARGIN = 0.02  # m: ...unless it is further than that from everything (MuJoCo's margin)
 VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
 VERTICAL_TOL = 0.004  # m the hand may stray from the vertical line between levels
-QUICK_IK_ITERATIONS = 6  # a first IK pass for the above poses (see _above_solutions)
+QUICK_IK_ITERATIONS = 6  # a first IK pass for the above poses (see _above_solutions)...
+QUICK_TURN_EXCESS = 0.5  # rad: ...of the candidates whose turned seed is this near the limits
 GRIPPER_ACTUATION_S = 0.5  # robot time to close or open the gripper
 SETTLE_MAX_STEPS = 300
 SETTLE_MIN_STEPS = 20
@@ -404,7 +405,10 @@ class MotionExecutor:
 
         A first pass gives each row QUICK_IK_ITERATIONS from its turned seed: most candidates
         converge by then, and the others (often a twin the wrist cannot turn to) would hold the
-        whole batch to the stall limit. They are solved only if every quick candidate fails."""
+        whole batch to the stall limit. Rows whose turned seed lies more than QUICK_TURN_EXCESS
+        beyond a joint limit (a turn the wrist cannot make; 2 of 56 such rows converged in the
+        motion benchmark) are left out of it. The rest are solved only if every quick candidate
+        fails."""
         heights = (max(TRAVEL_Z, xyz[2] + APPROACH_CLEARANCE), xyz[2] + APPROACH_CLEARANCE)
         for z in heights:
             targets = []
@@ -413,12 +417,16 @@ class MotionExecutor:
                 above[2, 3] = z
                 targets.append(above)
             stacked = np.stack(targets)
-            quick = self.kin.solve(
-                stacked, self.kin.turned_seeds(stacked, q0), max_iter=QUICK_IK_ITERATIONS
+            seeds = self.kin.turned_seeds(stacked, q0, clip=False)
+            turnable = np.flatnonzero(self.kin.beyond_limits(seeds) <= QUICK_TURN_EXCESS)
+            quick = (
+                self.kin.solve(stacked[turnable], seeds[turnable], max_iter=QUICK_IK_ITERATIONS)
+                if turnable.size
+                else None
             )
-            if quick.ok.any():
+            if quick is not None and quick.ok.any():
                 self._above_z_used = z
-                pending = np.flatnonzero(~quick.ok)
+                pending = np.setdiff1d(np.arange(len(low_poses)), turnable[quick.ok])
 
                 def rest(pending=pending, stacked=stacked) -> list[tuple[int, np.ndarray]]:
                     sol = self.kin.solve(
@@ -426,7 +434,7 @@ class MotionExecutor:
                     )
                     return [(int(i), sol.q[k]) for k, i in enumerate(pending) if sol.ok[k]]
 
-                found = [(i, quick.q[i]) for i in range(len(low_poses)) if quick.ok[i]]
+                found = [(int(i), quick.q[k]) for k, i in enumerate(turnable) if quick.ok[k]]
                 return found, (rest if pending.size else None)
             sol = self.kin.solve_with_restarts(stacked, q0, rng_seed=_target_seed(xyz), turn=True)
             found = [(i, sol.q[i]) for i in range(len(low_poses)) if sol.ok[i]]

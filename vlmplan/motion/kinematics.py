@@ -155,11 +155,14 @@ class PandaKinematics:
         y = jac.transpose(0, 2, 1) @ np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, err)
         return y[:, :, 0] + NULL_GAIN * (toward_seed - y[:, :, 1])
 
-    def turned_seeds(self, targets_world: np.ndarray, q: np.ndarray) -> np.ndarray:
+    def turned_seeds(
+        self, targets_world: np.ndarray, q: np.ndarray, clip: bool = True
+    ) -> np.ndarray:
         """``q`` with the base joint turned by the target's azimuth from the current TCP and the
         last joint by the rest of the turn about the vertical: the arm keeps its shape, so
         damped least squares starts near the target instead of taking its capped steps around
-        the base (a move across the table takes 12 to 17 iterations from ``q`` itself)."""
+        the base (a move across the table takes 12 to 17 iterations from ``q`` itself). With
+        ``clip`` false, the turns are not clipped to the joint limits (``beyond_limits``)."""
         target = self._to_base(np.asarray(targets_world, dtype=float))
         pose, jac = self.fast.fk_jacobian(q[None])
         here, rot = pose[0, :3, 3], pose[0, :3, :3]
@@ -172,7 +175,11 @@ class PandaKinematics:
         wrist = jac[0, 5, -1]  # the last joint's axis, vertical component (about -1: hand down)
         if abs(wrist) > 0.5:
             seeds[:, -1] += rest / wrist
-        return np.clip(seeds, self.lower, self.upper)
+        return np.clip(seeds, self.lower, self.upper) if clip else seeds
+
+    def beyond_limits(self, q: np.ndarray) -> np.ndarray:
+        """How far each configuration (B, 7) is outside the joint limits: its largest excess."""
+        return np.maximum(q - self.upper, self.lower - q).max(axis=1).clip(min=0.0)
 
     def vertical_rates(self, q: np.ndarray, damping: float = 0.01) -> np.ndarray:
         """For each configuration (B, 7), the joint rates that move the TCP straight up at 1 m
