@@ -44,12 +44,9 @@ class NumpyChain:
         self._axes = np.stack(self.axes)
         self._z_axes = bool(np.all(self._axes == (0.0, 0.0, 1.0)))
         # Per joint: the fixed offset's translation, and its rotation folded into the joint's
-        # (R_j = R_pre_j @ rot(axis_j, q_j)); the axis as seen before the offset's rotation.
+        # (R_j = R_pre_j @ rot(axis_j, q_j)).
         self._pre_t = self._pre[:, :3, 3].copy()
         self._pre_r = self._pre[:, :3, :3].copy()
-        self._pre_axes = np.einsum("jik,jk->ji", self._pre_r, self._axes)
-        self._post_r = self.post[:3, :3].copy()
-        self._post_t = self.post[:3, 3].copy()
 
     def _rotations(self, q: np.ndarray) -> np.ndarray:
         """(B, n, 3, 3) rotations about each joint's axis (Rodrigues, as pytorch-kinematics)."""
@@ -80,26 +77,23 @@ class NumpyChain:
     def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The end frame's poses (B, 4, 4) and geometric Jacobians (B, 6, n) in the base frame."""
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))
-        batch = q.shape[0]
-        joint_rot = self._pre_r @ self._rotations(q)  # (B, n, 3, 3)
-        rot = np.empty((self.n + 1, batch, 3, 3))
-        rot[0] = np.eye(3)
-        pos = np.zeros((self.n + 1, batch, 3))
-        z = np.empty((self.n, batch, 3))
-        for j in range(self.n):
-            # Joint j sits at the previous frame moved by its offset; it turns about its axis.
-            np.matmul(rot[j], self._pre_t[j], out=pos[j + 1])
-            pos[j + 1] += pos[j]
-            np.matmul(rot[j], self._pre_axes[j], out=z[j])
-            np.matmul(rot[j], joint_rot[:, j], out=rot[j + 1])
-        end_rot = rot[-1] @ self._post_r
-        end_pos = rot[-1] @ self._post_t + pos[-1]
-        pose = np.zeros((batch, 4, 4))
-        pose[:, :3, :3] = end_rot
-        pose[:, :3, 3] = end_pos
-        pose[:, 3, 3] = 1.0
-        jac = np.empty((batch, 6, self.n))
-        r = end_pos[None] - pos[1:]  # (n, B, 3): from each joint to the end
+        batch, n = q.shape[0], self.n
+        # Each joint's transform from the previous joint's frame: its fixed offset, then its
+        # rotation. Their running products are the frames after each joint (n, B, 4, 4); a
+        # frame's origin is its joint's anchor, and its rotation carries the joint's axis.
+        local = np.empty((batch, n, 4, 4))
+        local[..., :3, :3] = self._pre_r @ self._rotations(q)
+        local[..., :3, 3] = self._pre_t
+        local[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+        frames = np.empty((n, batch, 4, 4))
+        frames[0] = local[:, 0]
+        for j in range(1, n):
+            np.matmul(frames[j - 1], local[:, j], out=frames[j])
+        pose = frames[-1] @ self.post
+        rot = frames[:, :, :3, :3]
+        z = rot[..., 2] if self._z_axes else (rot @ self._axes[:, None, :, None])[..., 0]
+        r = pose[None, :, :3, 3] - frames[:, :, :3, 3]  # (n, B, 3): from each joint to the end
+        jac = np.empty((batch, 6, n))
         jac[:, 0] = (z[..., 1] * r[..., 2] - z[..., 2] * r[..., 1]).T
         jac[:, 1] = (z[..., 2] * r[..., 0] - z[..., 0] * r[..., 2]).T
         jac[:, 2] = (z[..., 0] * r[..., 1] - z[..., 1] * r[..., 0]).T
