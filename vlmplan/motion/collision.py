@@ -48,6 +48,8 @@ class _Mode:
     obstacles: np.ndarray
     box_offset: np.ndarray
     moving_aabb: np.ndarray
+    obstacle_aabb: np.ndarray
+    gap: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -169,14 +171,14 @@ class CollisionWorld:
             self._reach = np.maximum(mode.reach, held_reach.max(axis=1, initial=0.0))
         # The obstacles do not move while checking: their world-aligned bounding boxes.
         ids = mode.obstacles
-        rot = d.geom_xmat[ids].reshape(-1, 3, 3)
-        aabb = m.geom_aabb[ids]
+        rot = d.geom_xmat.take(ids, axis=0).reshape(-1, 3, 3)
+        aabb = mode.obstacle_aabb
         # Coordinates first, (3, 1, obstacles): NumPy's loops then run along the obstacles.
-        centre = d.geom_xpos[ids] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
-        half = np.einsum("nij,nj->ni", np.abs(rot), aabb[:, 3:])
-        self._obstacle_centre = np.ascontiguousarray(centre.T[:, None, :])
-        self._obstacle_half = np.ascontiguousarray(half.T[:, None, :])
-        self._gap = np.empty((3, len(mode.moving), len(ids)))
+        centre = (rot @ aabb[:, :3, None])[:, :, 0]
+        centre += d.geom_xpos.take(ids, axis=0)
+        self._obstacle_centre = centre.T[:, None, :].copy()
+        self._obstacle_half = (np.abs(rot) @ aabb[:, 3:, None])[:, :, 0].T[:, None, :].copy()
+        self._gap = mode.gap
 
     def _mode(self, held: str | None, allowed: str | None, margin: float) -> _Mode:
         """What ``check_mode`` sets, for one held object, allowed object and margin."""
@@ -226,6 +228,8 @@ class CollisionWorld:
             ),
             # Each moving geom's box in its own frame: centre (n, 3, 1) and half sizes (n, 3).
             moving_aabb=np.ascontiguousarray(m.geom_aabb[moving_ids]),
+            obstacle_aabb=np.ascontiguousarray(m.geom_aabb[obstacle_ids]),
+            gap=np.empty((3, len(moving_ids), len(obstacle_ids))),  # scratch for the bound
         )
 
     def physics_mode(self) -> None:

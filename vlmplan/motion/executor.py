@@ -75,6 +75,9 @@ class _Grip:
     tcp_to_obj: np.ndarray  # 4x4, object pose in the TCP frame
     half_opening: float
     suction: bool
+    # The same, in the frame of the TCP's body (for ``MotionExecutor._carry``).
+    body_pos: np.ndarray
+    body_quat: np.ndarray
 
 
 @dataclass
@@ -163,7 +166,7 @@ class MotionExecutor:
         self.grip: _Grip | None = None
         self.film_fps = 0.0  # > 0: keep each executed action's motion as frames
         self.last_frames: list[np.ndarray] = []
-        self._quat = np.empty(4)
+        self._tcp_body = int(scene.model.site_bodyid[scene.tcp_site])
         self._above_z_used = TRAVEL_Z  # the height of the last above poses solved
         self._frozen_qadr = np.concatenate([scene.arm_qadr, scene.finger_qadr])
         self._frozen_dadr = np.concatenate([scene.arm_dadr, scene.finger_dadr])
@@ -382,11 +385,11 @@ class MotionExecutor:
         ``pose`` (the Panda is redundant: big joint changes near the base can bow the path)."""
         for _ in range(5):
             mids = 0.5 * (path[:-1] + path[1:])
-            ends = self._tcp_xyz(path)
             stray = np.hypot(*(self._tcp_xyz(mids)[:, :2] - pose[:2, 3]).T)
             bad = np.flatnonzero(stray > VERTICAL_TOL)
             if bad.size == 0:
                 return path
+            ends = self._tcp_xyz(path)
             targets = []
             for k in bad:
                 level = pose.copy()
@@ -459,7 +462,15 @@ class MotionExecutor:
         mujoco.mj_kinematics(scene.model, scene.data)
         tcp = self._tcp_pose()
         obj_pose = self._object_pose_matrix(obj)
-        self.grip = _Grip(obj, np.linalg.inv(tcp) @ obj_pose, half_open, suction)
+        d = scene.data
+        a, body = scene.obj_qadr[obj], self._tcp_body
+        body_pos, body_quat, inverse = np.empty(3), np.empty(4), np.empty(4)
+        mujoco.mju_negQuat(inverse, d.xquat[body])
+        mujoco.mju_rotVecQuat(body_pos, d.qpos[a : a + 3] - d.xpos[body], inverse)
+        mujoco.mju_mulQuat(body_quat, inverse, d.qpos[a + 3 : a + 7])
+        self.grip = _Grip(
+            obj, np.linalg.inv(tcp) @ obj_pose, half_open, suction, body_pos, body_quat
+        )
         scene.held = obj
         self._sweep(plan, vertical, held=obj, allowed=None, doing=f"lifting {obj}")
         self.world.physics_mode()
@@ -830,11 +841,12 @@ class MotionExecutor:
         scene = self.scene
         d = scene.data
         mujoco.mj_kinematics(scene.model, d)
-        rot = d.site_xmat[scene.tcp_site].reshape(3, 3)
+        body_quat = d.xquat[self._tcp_body]
         a = scene.obj_qadr[grip.obj]
-        d.qpos[a : a + 3] = rot @ grip.tcp_to_obj[:3, 3] + d.site_xpos[scene.tcp_site]
-        mujoco.mju_mat2Quat(self._quat, (rot @ grip.tcp_to_obj[:3, :3]).reshape(-1))
-        d.qpos[a + 3 : a + 7] = self._quat
+        pos = d.qpos[a : a + 3]
+        mujoco.mju_rotVecQuat(pos, grip.body_pos, body_quat)
+        pos += d.xpos[self._tcp_body]
+        mujoco.mju_mulQuat(d.qpos[a + 3 : a + 7], body_quat, grip.body_quat)
         v = scene.obj_dadr[grip.obj]
         d.qvel[v : v + 6] = 0.0
 
