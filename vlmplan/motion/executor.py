@@ -688,9 +688,9 @@ class MotionExecutor:
     def _settling_objects(self, obj: str) -> list[str]:
         """The released object and every object that could be touched while it settles: those
         its bounding sphere could reach if it slid SLIDE_TOL and fell over (its centre moves
-        at most its radius more), then, in turn, those within SETTLE_PUSH_REACH of one already
-        in (a pushed neighbour moves at most PUSH_TOL before the place is rejected). The others
-        are held still while it settles, like the robot."""
+        at most its radius more), with SETTLE_PUSH_REACH to spare, then, in turn, those within
+        SETTLE_PUSH_REACH of one already in (a pushed neighbour moves at most PUSH_TOL before
+        the place is rejected). The others are held still while it settles, like the robot."""
         scene = self.scene
         names = scene.task.object_names
         centre = {n: np.array(scene.object_pose(n).pos) for n in names}
