@@ -52,7 +52,15 @@ def test_bench_run_prints_one_json_line(tmp_path):
 @pytest.mark.slow
 def test_bench_motion_prints_one_json_line(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "motion.py"), "--json", "--conditions", "1"],
+        [
+            sys.executable,
+            str(ROOT / "bench" / "motion.py"),
+            "--json",
+            "--conditions",
+            "1",
+            "--passes",
+            "2",
+        ],
         cwd=tmp_path,
         capture_output=True,
         text=True,
