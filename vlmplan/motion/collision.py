@@ -6,9 +6,10 @@ For checking, geoms are split into *movers* (the robot and the held object) and 
 the model's own bits back.
 
 Sweeps advance conservatively: ``probe`` reads a lower bound on the movers' clearance (the
-movers' world-aligned boxes against the obstacles', then MuJoCo's contacts within a margin), and ``speed``,
-``accel`` and ``travel`` bound how far any point of the movers moves along a joint-space line,
-so that a check may come as far on as the clearance allows (``docs/motion.md``).
+movers' world-aligned boxes against the obstacles', then MuJoCo's contacts within a margin),
+and ``speed``, ``accel`` and ``travel`` bound how far any point of the movers moves along a
+joint-space line, so that a check may come as far on as the clearance allows
+(``docs/motion.md``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from vlmplan.tasks.scene import Scene
+from vlmplan.tasks.scene import Scene, as_slice
 
 PENETRATION_TOL = 0.002  # m: resting contacts and grazes shallower than this are not collisions
 FINGER_BODIES = (
@@ -100,9 +101,7 @@ class CollisionWorld:
         # Which collidable robot geoms each arm joint moves (the base and the mount never move).
         arm_joints = [m.joint(f"robot0_joint{i}").id for i in range(1, 8)]
         self.arm_joints = np.array(arm_joints)
-        first = arm_joints[0]  # the joints' rows in MuJoCo's arrays: a slice where contiguous
-        contiguous = arm_joints == list(range(first, first + len(arm_joints)))
-        self._joint_rows = slice(first, first + len(arm_joints)) if contiguous else self.arm_joints
+        self._joint_rows = as_slice(self.arm_joints)  # the joints' rows in MuJoCo's arrays
         moved_by = np.zeros((len(arm_joints), m.ngeom), dtype=bool)
         for g in range(m.ngeom):
             body = int(m.geom_bodyid[g])
@@ -241,7 +240,7 @@ class CollisionWorld:
 
     def settle_mode(self, active: Iterable[str]) -> None:
         """Contact bits for settling a released object: only the ``active`` objects (the
-        released one and those it could reach, ``MotionExecutor._settle``) collide, with each
+        released one and those it could reach, ``MotionExecutor._settling_objects``) collide, with each
         other, the table and receptacles, the robot and the other objects; the robot and the
         other objects are held still, so their contacts with each other or with the table
         cannot change what the active objects do. Static geoms get contype 1, active objects
@@ -347,8 +346,8 @@ class CollisionWorld:
         movers and the obstacles, and the deepest penetration beyond PENETRATION_TOL, if any
         (as ``penetration`` reports it).
 
-        First the movers' world-aligned boxes against the obstacles'; where that bound is below the
-        margin, one ``mj_collision`` with the margin: MuJoCo reports every pair closer than
+        First the movers' world-aligned boxes against the obstacles'; where that bound is below
+        the margin, one ``mj_collision`` with the margin: MuJoCo reports every pair closer than
         the margin with its signed distance (the margin where none is). Box-box pairs are the
         exception (MuJoCo's box-box routine reports wrong distances with a margin, too large
         by up to 2 cm in our tests and bogus depths when boxes touch): for them the mover

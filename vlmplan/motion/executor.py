@@ -696,25 +696,21 @@ class MotionExecutor:
         centre = {n: np.array(scene.object_pose(n).pos) for n in names}
         radius = self._object_radius
         reach = 2.0 * radius[obj] + SLIDE_TOL + SETTLE_PUSH_REACH
-        active = [obj]
-        rest = [
+        active = [obj] + [
             n
             for n in names
-            if n != obj and float(np.linalg.norm(centre[n] - centre[obj])) - radius[n] >= reach
+            if n != obj and float(np.linalg.norm(centre[n] - centre[obj])) - radius[n] < reach
         ]
-        active += [n for n in names if n != obj and n not in rest]
-        grown = True
-        while grown:
-            near = [
-                n
-                for n in rest
-                if any(
-                    float(np.linalg.norm(centre[n] - centre[a])) - radius[n] - radius[a]
-                    < SETTLE_PUSH_REACH
-                    for a in active[1:]
-                )
-            ]
-            grown = bool(near)
+        rest = [n for n in names if n not in active]
+        while near := [
+            n
+            for n in rest
+            if any(
+                float(np.linalg.norm(centre[n] - centre[a])) - radius[n] - radius[a]
+                < SETTLE_PUSH_REACH
+                for a in active[1:]
+            )
+        ]:
             active += near
             rest = [n for n in rest if n not in near]
         return active

@@ -152,7 +152,8 @@ def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     )
 
 
-def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+def as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """Indices as a slice where they are contiguous (cheaper to read and write arrays with)."""
     start = int(idx[0])
     return (
         slice(start, start + len(idx)) if np.array_equal(idx, start + np.arange(len(idx))) else idx
@@ -176,7 +177,7 @@ class Scene:
         self.arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ARM_JOINTS])
         self.arm_dadr = np.array([m.jnt_dofadr[jid(n)] for n in ARM_JOINTS])
         # Slices where the addresses are contiguous (they are for the Panda): cheaper to set.
-        self._arm_q, self._arm_v = _as_slice(self.arm_qadr), _as_slice(self.arm_dadr)
+        self._arm_q, self._arm_v = as_slice(self.arm_qadr), as_slice(self.arm_dadr)
         self.finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in FINGER_JOINTS])
         self.finger_dadr = np.array([m.jnt_dofadr[jid(n)] for n in FINGER_JOINTS])
         self.obj_qadr = {o.name: int(m.jnt_qposadr[jid(f"{o.name}_joint0")]) for o in task.objects}
