@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 MAX_RESPONSE_CHARS = 1_000_000  # longer responses are cut before parsing (bounded time)
 MAX_ACTIONS = 10_000  # a hard ceiling; the planner's own cap (max_plan_actions) is lower
+PRIMITIVES = ("pick", "place")  # the primitives the prompts offer
 
 
 class PlanParseError(ValueError):
@@ -65,6 +66,10 @@ def _parse_action(text: str) -> Action:
     if m is None:
         raise PlanParseError(f"not an action: {text[:120]!r}")
     name = m.group("name")
+    if name not in PRIMITIVES:
+        raise PlanParseError(
+            f"unknown primitive {name!r} in {text[:120]!r}: the prompt offers {', '.join(PRIMITIVES)}"
+        )
     objects = []
     objs = m.group("objs").strip()
     if objs:

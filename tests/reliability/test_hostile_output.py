@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from vlmplan.models.base import Reply
 from vlmplan.motion.executor import MotionExecutor
-from vlmplan.parsing import MAX_ACTIONS, PlanParseError, parse_plan
+from vlmplan.parsing import MAX_ACTIONS, PRIMITIVES, PlanParseError, parse_plan
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
 from vlmplan.tasks import get_task
 from vlmplan.tasks.sampling import initial_condition
@@ -252,6 +252,9 @@ well_formed_action = st.builds(
 @settings(max_examples=3000, deadline=None, suppress_health_check=list(HealthCheck))
 def test_fuzz_executor(executor, actions):
     result = parse_within_budget(json.dumps({"Full Plan": actions}))
+    if any(a.split("(")[0] not in PRIMITIVES for a in actions):  # outside the action format
+        assert isinstance(result, PlanParseError) and "unknown primitive" in str(result)
+        return
     assert not isinstance(result, PlanParseError), result
     execute_safely(executor, result)
 
