@@ -55,9 +55,12 @@ def cell(row: pd.Series, metric: str) -> Cell:
         if _missing(rate) or n_valid == 0:
             return Cell(None, on_n_valid=True)
         return Cell(Proportion.from_rate(float(rate), n_valid), on_n_valid=True)
-    if _missing(rate) or n_valid == 0:
+    n = n_valid
+    if metric == "CFP" and "cfp_n" in row.index and not _missing(row["cfp_n"]):
+        n = int(row["cfp_n"])  # every trial that left a final logical plan (protocol)
+    if _missing(rate) or n == 0:
         return Cell(None)
-    return Cell(Proportion.from_rate(float(rate), n_valid))
+    return Cell(Proportion.from_rate(float(rate), n))
 
 
 def _missing(value: Any) -> bool:

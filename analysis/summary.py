@@ -1,7 +1,7 @@
-"""The summary: one row per scenario (task environment x model) and planner.
+"""The summary: one row per scenario (task environment x model x planner, by scenario key).
 
-It is made from the MLflow store (the scenario runs' metrics and correction counts) or read from
-a CSV, which may come from elsewhere: a published table has rates and ``n_valid`` but no
+It is made from the MLflow store (each scenario's trial runs, merged by initial condition) or
+read from a CSV, which may come from elsewhere: a published table has rates and ``n_valid`` but no
 correction counts, and every function downstream accepts that.
 """
 
@@ -19,18 +19,12 @@ log = logging.getLogger(__name__)
 
 RATES = ("GAR", "TCR", "CFP", "PCR", "NCR")
 COUNTS = ("pos", "pos_possible", "neg", "neg_possible")
-COLUMNS = ("env", "model", "planner", *RATES, "n_valid", *COUNTS, "n_invalid", "scenario_run")
+COLUMNS = (
+    "env", "model", "planner", *RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS,
+    "scenario", "scenario_run",
+)  # fmt: skip
 REQUIRED = ("env", "model", "planner", *RATES, "n_valid")
 
-# The study's labels for the planner presets; any other planner keeps its own name.
-PLANNER_LABELS = {
-    "ol": "OL",
-    "cl_full": "CL-F",
-    "cl_half": "CL-H",
-    "cl_short": "CL-S",
-    "cl_half_nws": "CL-H-NWS",
-    "cl_short_nws": "CL-S-NWS",
-}
 PLANNER_ORDER = ("OL", "CL-F", "CL-H", "CL-S", "CL-H-NWS", "CL-S-NWS")
 ENV_ORDER = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")
 
@@ -49,15 +43,22 @@ def store_exists(uri: str) -> bool:
     return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///") :]).exists()
 
 
-def planner_label(planner_id: str) -> str:
-    return PLANNER_LABELS.get(planner_id, planner_id)
-
-
 def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") -> pd.DataFrame:
-    """The finished scenario runs of ``experiment``; where a scenario and planner was run more
-    than once (a config changed, ``rerun=true``), the latest run stands and the others are
-    logged."""
-    from vlmplan.tracking import KIND, open_experiment, search_all_runs
+    """One row per scenario key of ``experiment``, its rates computed over its finished trial
+    runs: runs of one scenario are merged by trial (the latest record of each initial condition
+    stands), different scenarios never are."""
+    from vlmplan.metrics import scenario_metrics
+    from vlmplan.tracking import (
+        KIND,
+        MODEL_LABEL,
+        PARENT,
+        PLANNER_LABEL,
+        SCENARIO,
+        latest_by_trial,
+        open_experiment,
+        outcome_from_run,
+        search_all_runs,
+    )
 
     uri = tracking_uri or default_tracking_uri()
     if not store_exists(uri):
@@ -66,26 +67,62 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
     if experiment_id is None:
         raise SummaryError(f"no experiment {experiment!r} in {uri}")
     runs = search_all_runs(
-        client, experiment_id, f"tags.`{KIND}` = 'scenario' and attributes.status = 'FINISHED'"
+        client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
     )
-    latest: dict[tuple[str, str, str], Any] = {}
-    for run in sorted(runs, key=lambda r: r.info.start_time):
-        p = run.data.params
-        key = (p["env"], p["model"], planner_label(p["planner"]))
-        if key in latest:
-            log.info("%s: a later scenario run replaces %s", "/".join(key), latest[key].info.run_id)
-        latest[key] = run
+    by_scenario: dict[str, list[Any]] = {}
+    unkeyed = 0
+    for run in runs:
+        key = run.data.tags.get(SCENARIO)
+        if key:
+            by_scenario.setdefault(key, []).append(run)
+        else:
+            unkeyed += 1
+    if unkeyed:
+        log.warning(
+            "%d trial run(s) have no scenario key (recorded by an older vlmplan) and are left "
+            "out; run their sweeps again to include them",
+            unkeyed,
+        )
     rows = []
-    for (env, model, planner), run in latest.items():
-        m = run.data.metrics
-        row: dict[str, object] = {"env": env, "model": model, "planner": planner}
-        row.update({k: m.get(k, math.nan) for k in RATES})
-        row.update({k: int(m.get(k, 0)) for k in ("n_valid", *COUNTS, "n_invalid")})
-        row["scenario_run"] = run.info.run_id
+    for key, trial_runs in by_scenario.items():
+        newest = max(trial_runs, key=lambda r: (r.info.start_time, r.info.run_id))
+        tags = newest.data.tags
+        metrics = scenario_metrics(
+            [outcome_from_run(r) for r in latest_by_trial(trial_runs).values()]
+        )
+        row: dict[str, object] = {
+            "env": newest.data.params["env"],
+            "model": tags[MODEL_LABEL],
+            "planner": tags[PLANNER_LABEL],
+        }
+        values = metrics.as_dict()
+        row.update({k: math.nan if values[k] is None else values[k] for k in RATES})
+        row.update({k: values[k] for k in ("n_valid", "n_invalid", "cfp_n", *COUNTS)})
+        row.update({"scenario": key, "scenario_run": tags.get(PARENT, "")})
         rows.append(row)
     if not rows:
-        raise SummaryError(f"no finished scenario run in experiment {experiment!r} of {uri}")
-    return order(pd.DataFrame(rows, columns=list(COLUMNS)))
+        raise SummaryError(f"no finished trial run in experiment {experiment!r} of {uri}")
+    return order(_distinct_labels(pd.DataFrame(rows, columns=list(COLUMNS))))
+
+
+def _distinct_labels(summary: pd.DataFrame) -> pd.DataFrame:
+    """Scenarios whose labels coincide (they differ in a setting the labels do not show) keep
+    their own rows: the model label gets the scenario key's first digits, with a warning."""
+    clash = summary.duplicated(["env", "model", "planner"], keep=False)
+    for i in summary.index[clash]:
+        row = summary.loc[i]
+        label = f"{row['model']}#{row['scenario'][:6]}"
+        log.warning(
+            "%s/%s/%s: more than one scenario has these labels; this one (scenario %s) is "
+            "shown as model %s",
+            row["env"],
+            row["model"],
+            row["planner"],
+            row["scenario"],
+            label,
+        )
+        summary.loc[i, "model"] = label
+    return summary
 
 
 def order(summary: pd.DataFrame) -> pd.DataFrame:
@@ -114,9 +151,17 @@ def read(path: str | Path) -> pd.DataFrame:
     missing = [c for c in REQUIRED if c not in summary.columns]
     if missing:
         raise SummaryError(f"{path}: missing columns {missing}; a summary needs {list(REQUIRED)}")
-    for column in (*RATES, "n_valid", *COUNTS):
+    for column in (*RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS):
         if column in summary.columns:
             summary[column] = pd.to_numeric(summary[column], errors="coerce")
+    # An external summary may leave out the invalid trials (then none) and CFP's denominator
+    # (then every trial: the study divides CFP by all of them).
+    if "n_invalid" not in summary.columns:
+        summary["n_invalid"] = 0
+    summary["n_invalid"] = summary["n_invalid"].fillna(0)
+    if "cfp_n" not in summary.columns:
+        summary["cfp_n"] = summary["n_valid"] + summary["n_invalid"]
+    summary["cfp_n"] = summary["cfp_n"].fillna(summary["n_valid"] + summary["n_invalid"])
     bad = summary[(summary[list(RATES)] < 0).any(axis=1) | (summary[list(RATES)] > 1).any(axis=1)]
     if len(bad):
         raise SummaryError(f"{path}: rates outside [0, 1] in rows {list(bad.index)}")

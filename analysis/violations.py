@@ -15,17 +15,27 @@ from typing import Any
 
 import pandas as pd
 
-from analysis.summary import default_tracking_uri, planner_label, store_exists
+from analysis.summary import default_tracking_uri, store_exists
 
 
 def trial_records(
     tracking_uri: str | None = None,
     experiment: str = "vlmplan",
-    scenario_runs: Iterable[str] | None = None,
+    scenarios: Iterable[str] | None = None,
 ) -> Iterator[dict[str, Any]]:
-    """The trial records (``trial.json`` as dicts) of the finished trial runs, optionally only
-    those under the given scenario runs (a summary's ``scenario_run`` column)."""
-    from vlmplan.tracking import KIND, PARENT, open_experiment, search_all_runs
+    """The trial records (``trial.json`` as dicts, with the scenario's labels as
+    ``model_label`` and ``planner_label``) of each scenario's latest finished trial run per
+    initial condition, as the summary counts them; optionally only those of the given scenario
+    keys (a summary's ``scenario`` column)."""
+    from vlmplan.tracking import (
+        KIND,
+        MODEL_LABEL,
+        PLANNER_LABEL,
+        SCENARIO,
+        latest_by_trial,
+        open_experiment,
+        search_all_runs,
+    )
 
     uri = tracking_uri or default_tracking_uri()
     if not store_exists(uri):
@@ -33,16 +43,23 @@ def trial_records(
     client, experiment_id = open_experiment(uri, experiment)
     if experiment_id is None:
         return
-    wanted = set(scenario_runs) if scenario_runs is not None else None
+    wanted = set(scenarios) if scenarios is not None else None
     runs = search_all_runs(
         client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
     )
+    by_scenario: dict[str, list[Any]] = {}
+    for run in runs:
+        key = run.data.tags.get(SCENARIO)
+        if key and (wanted is None or key in wanted):
+            by_scenario.setdefault(key, []).append(run)
     with tempfile.TemporaryDirectory() as tmp:
-        for run in runs:
-            if wanted is not None and run.data.tags.get(PARENT) not in wanted:
-                continue
-            path = client.download_artifacts(run.info.run_id, "trial.json", tmp)
-            yield json.loads(Path(path).read_text(encoding="utf-8"))
+        for trial_runs in by_scenario.values():
+            for run in latest_by_trial(trial_runs).values():
+                path = client.download_artifacts(run.info.run_id, "trial.json", tmp)
+                record = json.loads(Path(path).read_text(encoding="utf-8"))
+                record["model_label"] = run.data.tags.get(MODEL_LABEL, record["model"])
+                record["planner_label"] = run.data.tags.get(PLANNER_LABEL, record["planner"])
+                yield record
 
 
 def rule_violations(records: Iterable[dict[str, Any]]) -> pd.DataFrame:
@@ -52,7 +69,11 @@ def rule_violations(records: Iterable[dict[str, Any]]) -> pd.DataFrame:
     for record in records:
         if not record["valid"]:
             continue
-        key = (record["env"], record["model"], planner_label(record["planner"]))
+        key = (
+            record["env"],
+            record.get("model_label", record["model"]),
+            record.get("planner_label", record["planner"]),
+        )
         plans = [q for q in record["queries"] if q["violations"] is not None]
         total = totals.setdefault(key, [0, 0])
         total[0] += len(plans)

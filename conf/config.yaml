@@ -10,7 +10,6 @@ defaults:
   - override hydra/job_logging: vlmplan
 
 trials: 50            # how many of the 50 initial conditions, from the first
-seed: 0
 trial_workers: 1      # trials of one job run at once (for models behind an API)
 rerun: false          # true: run again trials already recorded as finished
 max_plan_actions: 200 # a longer plan is cut, with a note in the trial record

@@ -26,7 +26,7 @@ def test_main_command_runs_a_scenario(tmp_path):
         timeout=300,
     )
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "cube_easy/oracle/cl_short: GAR 1.000  TCR 1.000  CFP 1.000" in run.stdout
+    assert "cube_easy/oracle/CL-S: GAR 1.000  TCR 1.000  CFP 1.000" in run.stdout
     assert "records:" in run.stdout
     assert (tmp_path / "mlflow.db").exists()  # the default store: mlflow.db where the command runs
     scenario = json.loads((tmp_path / "run" / "scenario.json").read_text())

@@ -45,7 +45,6 @@ SCENARIO_PARAMS = {
     "warm_start",
     "budget",
     "trials",
-    "seed",
     "vlmplan_version",
     "git_commit",
     "model_string",

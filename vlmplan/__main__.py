@@ -25,8 +25,9 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     from vlmplan.credentials import EnvFileError, install_log_redaction
-    from vlmplan.models.base import ModelConfigError
+    from vlmplan.models.base import ModelConfigError, ModelFatalError
     from vlmplan.run import format_metrics, prepare_model, run_scenario
+    from vlmplan.scenario import scenario_of
 
     install_log_redaction()  # Hydra has set up its handlers by now
     try:
@@ -36,8 +37,12 @@ def main(cfg: DictConfig) -> None:
         log.error("bad configuration: %s", err)
         sys.exit(2)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    result = run_scenario(cfg, out_dir, model)
-    name = f"{cfg.env.id}/{cfg.model.id}/{cfg.planner.id}"
+    try:
+        result = run_scenario(cfg, out_dir, model)
+    except ModelFatalError as err:  # no retry can fix it: stop the sweep, not only the job
+        log.error("stopped: %s", err)
+        sys.exit(3)
+    name = scenario_of(cfg).label
     print(f"{name}: {format_metrics(result.metrics)}")
     if result.records:
         print(f"records: {out_dir / 'trials'} (trial.json and the PNGs sent, per trial)")

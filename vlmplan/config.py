@@ -29,6 +29,7 @@ class ModelConfig:
     api_key_env: str | None = None  # environment variable that holds the key
     timeout: float = 120.0  # seconds per request
     num_retries: int = 4
+    backoff_base_s: float = 1.0  # the first retry's wait; doubled for each further one
     temperature: float = 0.0
     max_tokens: int = 4096
     images: bool = True  # send the two views; a text-only model drops them
@@ -89,7 +90,6 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     trials: int = 50
-    seed: int = 0
     trial_workers: int = 1
     rerun: bool = False
     max_plan_actions: int = 200

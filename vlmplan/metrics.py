@@ -53,7 +53,8 @@ def trial_metrics(
 
 @dataclass(frozen=True)
 class ScenarioMetrics:
-    """Rates over the valid trials; None where undefined (no valid trial, nothing possible)."""
+    """Rates over the valid trials, CFP over the ``cfp_n`` trials that left a final logical
+    plan; None where undefined (no such trial, nothing possible)."""
 
     GAR: float | None
     TCR: float | None
@@ -66,6 +67,7 @@ class ScenarioMetrics:
     pos_possible: int
     neg: int
     neg_possible: int
+    cfp_n: int  # trials with a final logical plan: CFP's denominator
 
     def as_dict(self) -> dict[str, float | int | None]:
         return dict(self.__dict__)
@@ -78,14 +80,22 @@ class TrialOutcome:
     trial: int
     valid: bool
     metrics: TrialMetrics
+    invalid_cause: str = ""
 
 
 def _rate(num: int, den: int) -> float | None:
     return num / den if den else None
 
 
+def has_final_plan(trial: TrialRecord | TrialOutcome) -> bool:
+    """Valid, or invalid only because the motion stack failed: a final logical plan exists
+    (the study's CFP judges those too; a trial the service or a bug broke has none)."""
+    return trial.valid or trial.invalid_cause == "motion"
+
+
 def scenario_metrics(trials: Sequence[TrialRecord | TrialOutcome]) -> ScenarioMetrics:
     valid = [t for t in trials if t.valid]
+    planned = [t for t in trials if has_final_plan(t)]
     n = len(valid)
     pos = sum(t.metrics.positive_corrections for t in valid)
     pos_possible = sum(t.metrics.possible_positive_corrections for t in valid)
@@ -94,7 +104,7 @@ def scenario_metrics(trials: Sequence[TrialRecord | TrialOutcome]) -> ScenarioMe
     return ScenarioMetrics(
         GAR=_rate(sum(t.metrics.goal_achieved for t in valid), n),
         TCR=_rate(sum(t.metrics.task_completed for t in valid), n),
-        CFP=_rate(sum(t.metrics.final_plan_correct for t in valid), n),
+        CFP=_rate(sum(t.metrics.final_plan_correct for t in planned), len(planned)),
         PCR=_rate(pos, pos_possible),
         NCR=_rate(neg, neg_possible),
         n_valid=n,
@@ -103,4 +113,5 @@ def scenario_metrics(trials: Sequence[TrialRecord | TrialOutcome]) -> ScenarioMe
         pos_possible=pos_possible,
         neg=neg,
         neg_possible=neg_possible,
+        cfp_n=len(planned),
     )

@@ -11,6 +11,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+# Why a trial is invalid: the model's service, the motion stack (or simulator), or a bug.
+# Only a motion failure leaves a final logical plan (CFP counts it); a rerun retries the others.
+INVALID_CAUSES = ("service", "motion", "internal")
+RETRIED_CAUSES = ("service", "internal")
+
 
 @dataclass(frozen=True)
 class QueryRecord:
@@ -32,6 +37,8 @@ class QueryRecord:
     cache_hit: bool
     latency_s: float
     render_s: float
+    finish_reason: str | None = None  # as the service reported it ("stop", "length", ...)
+    reused_from: str | None = None  # the first query: the trial whose answer it shares
 
 
 @dataclass(frozen=True)
@@ -80,6 +87,9 @@ class TrialRecord:
     render_s: float
     robot_s: float
     notes: tuple[str, ...] = field(default=())
+    scenario: str = ""  # the scenario key (vlmplan.scenario)
+    invalid_cause: str = ""  # "" when valid; else one of INVALID_CAUSES
+    first_plan_from: str = ""  # "fresh", or the trial whose first answer this one shares
 
     @property
     def prompt_tokens(self) -> int:

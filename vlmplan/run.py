@@ -10,6 +10,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from omegaconf import DictConfig
 
@@ -17,8 +18,14 @@ from vlmplan.metrics import ScenarioMetrics, TrialOutcome, scenario_metrics
 from vlmplan.models import build_model
 from vlmplan.models.base import PlannerModel
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
+from vlmplan.planning.pairing import FirstAnswers
 from vlmplan.records import TrialRecord, write_atomic
+from vlmplan.scenario import Scenario, scenario_of
 from vlmplan.tasks import get_task
+from vlmplan.tasks.spec import TaskSpec
+
+if TYPE_CHECKING:
+    from vlmplan.tracking import Tracker
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +33,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ScenarioResult:
     records: tuple[TrialRecord, ...]  # the trials this job ran (not those resumed past)
-    metrics: ScenarioMetrics  # over every finished trial of the scenario
+    metrics: ScenarioMetrics  # over every recorded trial of the scenario
     out_dir: Path
     tracking_uri: str | None = None
     scenario_run_id: str | None = None
@@ -54,28 +61,47 @@ def run_scenario(
     cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None
 ) -> ScenarioResult:
     """Run the job's trials (those not yet recorded, unless ``rerun``), record each, and
-    return the scenario's metrics over all of its finished trials."""
+    return the scenario's metrics over all of its recorded trials."""
     task = get_task(cfg.env.id)
     model = model or prepare_model(cfg)
     spec = planner_spec(cfg, task.k)
-    tracker = None
-    todo = list(range(cfg.trials))
-    name = f"{task.id}/{model.id}/{spec.id}"
-    if cfg.tracking.enabled:
-        from vlmplan.tracking import Tracker
+    scenario = scenario_of(cfg)
+    if not cfg.tracking.enabled:
+        return _run_trials(cfg, out_dir, task, model, spec, scenario, None, on_trial)
+    from vlmplan.tracking import Tracker
 
-        tracker = Tracker(
-            cfg,
-            model.describe(),
-            {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget},
-        )
+    tracker = Tracker(
+        cfg,
+        scenario,
+        model.describe(),
+        {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget},
+    )
+    with tracker.lock():
+        return _run_trials(cfg, out_dir, task, model, spec, scenario, tracker, on_trial)
+
+
+def _run_trials(
+    cfg: DictConfig,
+    out_dir: Path,
+    task: TaskSpec,
+    model: PlannerModel,
+    spec: PlannerSpec,
+    scenario: Scenario,
+    tracker: Tracker | None,
+    on_trial,
+) -> ScenarioResult:
+    name = scenario.label
+    todo = list(range(cfg.trials))
+    if tracker is not None:
         killed = tracker.mark_orphans_killed()
         if killed:
             log.warning(
-                "%s: marked %d run(s) left RUNNING by an earlier process as KILLED", name, killed
+                "%s: marked %d run(s) left RUNNING by a process that is gone as KILLED",
+                name,
+                killed,
             )
         if not cfg.rerun:
-            done = tracker.finished_trials()
+            done = tracker.done_trials()
             todo = [i for i in todo if i not in done]
             if len(todo) < cfg.trials:
                 log.info(
@@ -85,14 +111,14 @@ def run_scenario(
                     cfg.trials,
                     len(todo),
                 )
-        if not todo:
-            recorded = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
-            return ScenarioResult((), scenario_metrics(recorded), out_dir, tracker.uri, None)
+        # Also with nothing left to run: the scenario run is finished with its metrics.
         tracker.resume_or_start_scenario(cfg.rerun)
 
+    first_answers = FirstAnswers(cfg.cache.dir)
     local = threading.local()
     runners: list[TrialRunner] = []
     lock = threading.Lock()
+    stop = threading.Event()  # set when the job must end: no new trial starts
     progress = _progress(name, cfg.trials, len(todo))
 
     def runner() -> TrialRunner:
@@ -105,6 +131,8 @@ def run_scenario(
                 cfg.render.height,
                 cfg.max_plan_actions,
                 cfg.record.video_fps if cfg.record.video else 0.0,
+                scenario=scenario,
+                first_answers=first_answers,
             )
             with lock:
                 runners.append(local.runner)
@@ -112,8 +140,14 @@ def run_scenario(
 
     review = getattr(model, "review", None)  # replay: where the outcome differs from the record
 
-    def one(index: int) -> TrialRecord:
-        record, images = runner().run(index)
+    def one(index: int) -> TrialRecord | None:
+        if stop.is_set():
+            return None
+        try:
+            record, images = runner().run(index)
+        except BaseException:
+            stop.set()
+            raise
         if review is not None:
             differences = review(record)
             for line in differences:
@@ -140,9 +174,16 @@ def run_scenario(
                 with ThreadPoolExecutor(
                     max_workers=cfg.trial_workers, thread_name_prefix="trial"
                 ) as pool:
-                    records = list(pool.map(one, todo))
+                    futures = [pool.submit(one, i) for i in todo]
+                    try:
+                        done_records = [f.result() for f in futures]
+                    except BaseException:
+                        stop.set()  # Ctrl-C or a fatal error: queued trials never start
+                        for f in futures:
+                            f.cancel()
+                        raise
             else:
-                records = [one(i) for i in todo]
+                done_records = [one(i) for i in todo]
     except BaseException:
         if tracker is not None:
             tracker.fail_scenario()
@@ -151,6 +192,8 @@ def run_scenario(
         progress.close()
         for r in runners:
             r.close()
+        first_answers.close()
+    records = [r for r in done_records if r is not None]
     outcomes: list[TrialOutcome] | list[TrialRecord] = records
     if tracker is not None:
         outcomes = [o for o in tracker.scenario_outcomes() if o.trial < cfg.trials]
@@ -164,6 +207,8 @@ def run_scenario(
                 "env": task.id,
                 "model": model.id,
                 "planner": spec.id,
+                "label": scenario.label,
+                "scenario": scenario.key,
                 "horizon": spec.horizon,
                 "warm_start": spec.warm_start,
                 "budget": spec.budget,

@@ -3,7 +3,8 @@
 
 Writers in several processes share one store: every write retries on a locked SQLite database
 (or a busy tracking server) with back-off, and a process's threads write through one lock.
-Resume: a trial already recorded as FINISHED with the same config hash is skipped.
+Resume: a trial of the same scenario (``vlmplan.scenario``) already recorded as FINISHED, and
+valid or broken by the motion stack, is skipped; one the service or a bug broke runs again.
 """
 
 from __future__ import annotations
@@ -12,14 +13,14 @@ import contextlib
 import fcntl
 import functools
 import hashlib
-import json
 import logging
 import os
 import random
+import socket
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -28,22 +29,32 @@ from omegaconf import DictConfig, OmegaConf
 import vlmplan
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome
 from vlmplan.provenance import git_commit
-from vlmplan.records import TrialMetrics, TrialRecord
+from vlmplan.records import RETRIED_CAUSES, TrialMetrics, TrialRecord
+from vlmplan.scenario import Scenario
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-KIND, TRIAL, VALID, REASON, CONFIG = (
+KIND, TRIAL, VALID, REASON, CAUSE = (
     "vlmplan.kind",
     "vlmplan.trial",
     "vlmplan.valid",
     "vlmplan.invalid_reason",
-    "vlmplan.config_hash",
+    "vlmplan.invalid_cause",
+)
+SCENARIO, LABEL, MODEL_LABEL, PLANNER_LABEL = (
+    "vlmplan.scenario",
+    "vlmplan.label",
+    "vlmplan.model_label",
+    "vlmplan.planner_label",
+)
+FIRST_ANSWER, FIRST_FROM, PID, HOST = (
+    "vlmplan.first_answer",
+    "vlmplan.first_plan_from",
+    "vlmplan.pid",
+    "vlmplan.host",
 )
 PARENT = "mlflow.parentRunId"
-# Keys that do not change what a trial does, left out of the config hash.
-_NOT_IN_HASH = ("trials", "trial_workers", "rerun", "tracking", "cache", "record", "env_file")
-_MODEL_NOT_IN_HASH = ("timeout", "num_retries")
 
 
 def tracking_uri(cfg: DictConfig) -> str:
@@ -55,16 +66,81 @@ def tracking_uri(cfg: DictConfig) -> str:
     )
 
 
-def config_hash(cfg: DictConfig) -> str:
-    data = OmegaConf.to_container(cfg, resolve=True)
-    assert isinstance(data, dict)
-    for key in _NOT_IN_HASH:
-        data.pop(key, None)
-    model = dict(data.get("model", {}))
-    for key in _MODEL_NOT_IN_HASH:
-        model.pop(key, None)
-    data["model"] = model
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+def invalid_cause_of(tags: dict[str, str]) -> str:
+    """A trial run's invalid cause ("" when valid); read from the reason for runs recorded
+    before the cause had a tag of its own."""
+    if tags.get(VALID) == "true":
+        return ""
+    cause = tags.get(CAUSE)
+    if cause:
+        return cause
+    reason = tags.get(REASON, "")
+    if reason.startswith("motion stack failure"):
+        return "motion"
+    return "service" if reason.startswith("model service failed") else "internal"
+
+
+def outcome_from_run(run: Any) -> TrialOutcome:
+    """What the scenario rates need of a trial run (the inverse of :meth:`Tracker.log_trial`)."""
+    m = run.data.metrics
+    tags = run.data.tags
+    return TrialOutcome(
+        int(tags[TRIAL]),
+        tags.get(VALID) == "true",
+        TrialMetrics(
+            goal_achieved=bool(m.get("goal_achieved", 0.0)),
+            task_completed=bool(m.get("task_completed", 0.0)),
+            final_plan_correct=bool(m.get("final_plan_correct", 0.0)),
+            violations=(),
+            positive_corrections=int(m.get("positive_corrections", 0)),
+            possible_positive_corrections=int(m.get("possible_positive_corrections", 0)),
+            negative_corrections=int(m.get("negative_corrections", 0)),
+            possible_negative_corrections=int(m.get("possible_negative_corrections", 0)),
+        ),
+        invalid_cause_of(tags),
+    )
+
+
+def latest_by_trial(runs: list) -> dict[int, Any]:
+    """Trial index -> the latest finished trial run of that initial condition."""
+    out: dict[int, Any] = {}
+    for run in sorted(runs, key=lambda r: (r.info.start_time, r.info.run_id)):
+        out[int(run.data.tags[TRIAL])] = run
+    return out
+
+
+def _lock_path(uri: str, experiment: str, key: str) -> Path:
+    if uri.startswith("sqlite:///"):
+        uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
+    digest = hashlib.sha256(f"{uri}|{experiment}|{key}".encode()).hexdigest()[:24]
+    return Path(tempfile.gettempdir()) / "vlmplan-locks" / f"{digest}.lock"
+
+
+@contextlib.contextmanager
+def scenario_lock(uri: str, experiment: str, key: str, label: str) -> Iterator[None]:
+    """One process at a time runs a scenario of a store (on this machine): a second sweep of it
+    waits, saying which process holds it, then finds the trials done."""
+    path = _lock_path(uri, experiment, key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            log.warning("%s: %s is running this scenario; waiting for it to finish", label, holder)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"process {os.getpid()} on {socket.gethostname()}")
+        handle.flush()
+        try:
+            yield
+        finally:
+            handle.seek(0)
+            handle.truncate()
+            handle.flush()
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
@@ -150,17 +226,20 @@ class Tracker:
     """The MLflow side of one job: its scenario run and its trial runs."""
 
     def __init__(
-        self, cfg: DictConfig, model_info: dict[str, str], planner: dict[str, Any]
+        self,
+        cfg: DictConfig,
+        scenario: Scenario,
+        model_info: dict[str, str],
+        planner: dict[str, Any],
     ) -> None:
-        import mlflow
         from mlflow.tracking import MlflowClient
 
-        self.mlflow = mlflow
         self.uri = tracking_uri(cfg)
         self.cfg = cfg
-        self.hash = config_hash(cfg)
+        self.scenario = scenario
+        self.experiment = cfg.tracking.experiment
         self._lock = threading.Lock()
-        name = cfg.tracking.experiment
+        name = self.experiment
         # The first use of a SQLite store creates its schema; two processes doing that at once
         # collide (MLflow's migrations are not concurrent-safe), so they take turns.
         with _store_init_lock(self.uri):
@@ -182,85 +261,98 @@ class Tracker:
             "warm_start": str(planner["warm_start"]),
             "budget": str(planner["budget"]),
             "trials": str(cfg.trials),
-            "seed": str(cfg.seed),
             "vlmplan_version": vlmplan.__version__,
             "git_commit": git_commit(),
             "model_string": model_info.get("model_string", ""),
             "endpoint": model_info.get("endpoint", ""),
         }
-        self.run_name = f"{cfg.env.id}/{cfg.model.id}/{cfg.planner.id}"
+        self.tags = {
+            SCENARIO: scenario.key,
+            LABEL: scenario.label,
+            MODEL_LABEL: scenario.model_label,
+            PLANNER_LABEL: scenario.planner_label,
+            PID: str(os.getpid()),
+            HOST: socket.gethostname(),
+        }
+        self.run_name = scenario.label
         self.scenario_run_id: str | None = None
+
+    def lock(self) -> contextlib.AbstractContextManager[None]:
+        """Held while this job runs the scenario (see :func:`scenario_lock`)."""
+        return scenario_lock(self.uri, self.experiment, self.scenario.key, self.scenario.label)
 
     # -- resume --------------------------------------------------------------------------------
     def _search(self, filter_string: str) -> list:
         return search_all_runs(self.client, self.experiment_id, filter_string)
 
-    def finished_trials(self) -> dict[int, Any]:
-        """Trial index -> finished trial run, for this config."""
-        runs = self._search(
-            f"tags.`{KIND}` = 'trial' and tags.`{CONFIG}` = '{self.hash}' and attributes.status = 'FINISHED'"
+    def recorded_trials(self) -> dict[int, Any]:
+        """Trial index -> the latest finished trial run of this scenario."""
+        return latest_by_trial(
+            self._search(
+                f"tags.`{KIND}` = 'trial' and tags.`{SCENARIO}` = '{self.scenario.key}' "
+                "and attributes.status = 'FINISHED'"
+            )
         )
-        out: dict[int, Any] = {}
-        for run in runs:
-            out.setdefault(int(run.data.tags[TRIAL]), run)
-        return out
+
+    def done_trials(self) -> set[int]:
+        """The trials a plain rerun skips: valid ones, and those the motion stack broke (a
+        rerun would break them again); the service's and internal failures run again."""
+        return {
+            index
+            for index, run in self.recorded_trials().items()
+            if invalid_cause_of(run.data.tags) not in RETRIED_CAUSES
+        }
 
     def mark_orphans_killed(self) -> int:
-        """Runs of this config left RUNNING by a killed process are marked KILLED (not counted)."""
-        runs = self._search(f"tags.`{CONFIG}` = '{self.hash}' and attributes.status = 'RUNNING'")
+        """Runs of this scenario left RUNNING by a process that is gone are marked KILLED (not
+        counted). Called with the scenario lock held, so no live process of this machine is
+        writing them; a run of a process still alive here is left alone."""
+        runs = self._search(
+            f"tags.`{SCENARIO}` = '{self.scenario.key}' and attributes.status = 'RUNNING'"
+        )
+        killed = 0
         for run in runs:
+            if _process_alive(run.data.tags):
+                continue
             _retrying(
                 "mark killed",
                 functools.partial(self.client.set_terminated, run.info.run_id, "KILLED"),
             )
-        return len(runs)
+            killed += 1
+        return killed
 
     # -- writing -------------------------------------------------------------------------------
     def resume_or_start_scenario(self, rerun: bool) -> str:
-        """Reopen this config's latest scenario run (a resumed sweep), or start one."""
+        """Reopen this scenario's latest run (a resumed sweep), or start one."""
         if not rerun:
-            runs = self._search(f"tags.`{KIND}` = 'scenario' and tags.`{CONFIG}` = '{self.hash}'")
+            runs = self._search(
+                f"tags.`{KIND}` = 'scenario' and tags.`{SCENARIO}` = '{self.scenario.key}'"
+            )
             if runs:
                 run = max(runs, key=lambda r: r.info.start_time)
                 _retrying(
                     "reopen scenario run",
                     lambda: self.client.update_run(run.info.run_id, status="RUNNING"),
                 )
+                tags = {PID: self.tags[PID], HOST: self.tags[HOST]}
+                _retrying(
+                    "tag scenario run",
+                    lambda: self.client.log_batch(
+                        run.info.run_id, tags=[_tag(k, v) for k, v in tags.items()]
+                    ),
+                )
                 self.scenario_run_id = run.info.run_id
                 return run.info.run_id
         return self.start_scenario()
 
     def scenario_outcomes(self) -> list[TrialOutcome]:
-        """Every finished trial of this config, one per index, read back from MLflow."""
-        out = []
-        for index, run in sorted(self.finished_trials().items()):
-            m = run.data.metrics
-            out.append(
-                TrialOutcome(
-                    index,
-                    run.data.tags.get(VALID) == "true",
-                    TrialMetrics(
-                        goal_achieved=bool(m.get("goal_achieved", 0.0)),
-                        task_completed=bool(m.get("task_completed", 0.0)),
-                        final_plan_correct=bool(m.get("final_plan_correct", 0.0)),
-                        violations=(),
-                        positive_corrections=int(m.get("positive_corrections", 0)),
-                        possible_positive_corrections=int(
-                            m.get("possible_positive_corrections", 0)
-                        ),
-                        negative_corrections=int(m.get("negative_corrections", 0)),
-                        possible_negative_corrections=int(
-                            m.get("possible_negative_corrections", 0)
-                        ),
-                    ),
-                )
-            )
-        return out
+        """Every recorded trial of this scenario, the latest per initial condition."""
+        return [outcome_from_run(run) for _, run in sorted(self.recorded_trials().items())]
 
     def start_scenario(self) -> str:
         from mlflow.entities import Param
 
-        tags = {KIND: "scenario", CONFIG: self.hash, "mlflow.runName": self.run_name}
+        tags = {KIND: "scenario", **self.tags, "mlflow.runName": self.run_name}
         run = _retrying(
             "create scenario run",
             lambda: self.client.create_run(self.experiment_id, tags=tags, run_name=self.run_name),
@@ -284,12 +376,16 @@ class Tracker:
 
         assert self.scenario_run_id is not None
         now = int(time.time() * 1000)
+        first = record.queries[0].response if record.queries else None
         tags = {
             KIND: "trial",
             TRIAL: str(record.trial),
             VALID: str(record.valid).lower(),
             REASON: record.invalid_reason,
-            CONFIG: self.hash,
+            CAUSE: record.invalid_cause,
+            **self.tags,
+            FIRST_FROM: record.first_plan_from[:250],
+            FIRST_ANSWER: hashlib.sha256(first.encode()).hexdigest()[:16] if first else "",
             PARENT: self.scenario_run_id,
             "mlflow.runName": f"{self.run_name}/{record.trial:02d}",
         }
@@ -376,3 +472,25 @@ class Tracker:
         run_id = self.scenario_run_id
         if run_id is not None:
             _retrying("fail scenario run", lambda: self.client.set_terminated(run_id, "FAILED"))
+
+
+def _tag(key: str, value: str) -> Any:
+    from mlflow.entities import RunTag
+
+    return RunTag(key, value)
+
+
+def _process_alive(tags: dict[str, str]) -> bool:
+    """Whether the process that wrote a run is still running on this machine."""
+    if tags.get(HOST) != socket.gethostname() or not tags.get(PID, "").isdigit():
+        return False
+    pid = int(tags[PID])
+    if pid == os.getpid():
+        return False  # this process holds the lock: a run of its own left RUNNING is dead
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -1,6 +1,7 @@
 """The report of a small hand-made summary (12 scenarios) against files checked by hand once.
 
-The summary (tests/analysis/data/summary_small.csv) holds the edge cases on purpose: a scenario
+The summary (tests/analysis/data/summary_small.csv; its CFP was made over valid trials, so
+`cfp_n` = `n_valid`) holds the edge cases on purpose: a scenario
 whose OL has no valid trial, 1.0 against 1.0, PCR with nothing possible, a borderline z-test
 (12/48 against 5/50, p = 0.04995), a scenario without the no-warm-start variants, and a
 no-warm-start planner that is significantly better. Regenerate the expected files only after

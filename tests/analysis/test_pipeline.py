@@ -66,7 +66,7 @@ def test_sweep_to_summary_report_and_notebooks(swept):
     assert {"fig_cl_vs_ol.png", "fig_horizon.png", "fig_warm_start.png"} <= names
     assert {"observations.json", "observations.md"} <= names
 
-    records = list(trial_records(uri, "vlmplan", summary["scenario_run"]))
+    records = list(trial_records(uri, "vlmplan", summary["scenario"]))
     assert len(records) == 96
     violations = rule_violations(records)
     assert set(violations["model"]) <= {"oracle", "noisy_oracle"}

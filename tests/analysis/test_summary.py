@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -10,52 +11,79 @@ import pandas as pd
 import pytest
 
 from analysis import summary as summary_mod
-from vlmplan.metrics import ScenarioMetrics
+from vlmplan.metrics import scenario_metrics
+from vlmplan.records import TrialMetrics, TrialRecord
+from vlmplan.scenario import scenario_of
 from vlmplan.tracking import Tracker
 
 ROOT = Path(__file__).resolve().parents[2]
 PLANNER = {"horizon": 2, "warm_start": True, "budget": 10}
 
 
-def scenario(cfg, gar: float, n_valid: int, pos: int, pos_possible: int, finish: bool = True):
-    tracker = Tracker(cfg, {"model_string": "x", "endpoint": ""}, PLANNER)
-    tracker.start_scenario()
+def record(trial, goal=True, task=True, final=True, cause="", corrections=(0, 0, 0, 0)):
+    pos, pos_possible, neg, neg_possible = corrections
+    metrics = TrialMetrics(goal, task, final, (0,), pos, pos_possible, neg, neg_possible)
+    return TrialRecord(
+        env="cube_easy", model="oracle", planner="p", trial=trial, horizon=2, warm_start=True,
+        budget=10, valid=not cause, invalid_reason=f"{cause} broke it" if cause else "",
+        end_reason="", queries=(), actions=(), metrics=metrics, final_logical_plan=(),
+        executed_sequence=(), generation_failures=0, wall_s=0.0, model_s=0.0, motion_s=0.0,
+        render_s=0.0, robot_s=0.0, invalid_cause=cause,
+    )  # fmt: skip
+
+
+def scenario(cfg, *records, finish: bool = True):
+    """A scenario run of ``cfg`` with the given trial records, as the pipeline writes them."""
+    tracker = Tracker(cfg, scenario_of(cfg), {"model_string": "x", "endpoint": ""}, PLANNER)
+    tracker.resume_or_start_scenario(rerun=False)
+    for r in records:
+        tracker.log_trial(dataclasses.replace(r, scenario=tracker.scenario.key), {}, False)
     if finish:
-        tracker.finish_scenario(
-            ScenarioMetrics(
-                GAR=gar, TCR=gar / 2, CFP=gar, PCR=pos / pos_possible if pos_possible else None,
-                NCR=0.1, n_valid=n_valid, n_invalid=2 - n_valid if n_valid <= 2 else 0,
-                pos=pos, pos_possible=pos_possible, neg=1, neg_possible=10,
-            )
-        )  # fmt: skip
+        tracker.finish_scenario(scenario_metrics(tracker.scenario_outcomes()))
     return tracker.scenario_run_id
 
 
 def test_summary_from_mlflow(make_cfg, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    old = scenario(make_cfg("planner=cl_short"), 0.5, 2, 1, 2)
-    new = scenario(make_cfg("planner=cl_short", "seed=1"), 1.0, 2, 2, 2)  # a later run stands
-    scenario(make_cfg("planner=ol"), 0.5, 1, 0, 0)  # OL: PCR undefined
-    scenario(make_cfg("planner=cl"), 0.0, 2, 0, 4)  # the general planner keeps its name
-    scenario(make_cfg("planner=cl_full"), 0.0, 2, 0, 4, finish=False)  # unfinished: left out
-    scenario(make_cfg("env=ycb_easy", "planner=cl_half_nws"), 0.0, 0, 0, 0)  # nothing valid
+    short = make_cfg("planner=cl_short")
+    scenario(short, record(0, goal=False, task=False), record(1))
+    # the same scenario again (its preset spelled another way): trial 0 recorded anew wins
+    latest = scenario(make_cfg("planner=cl", "planner.horizon=short"), record(0))
+    scenario(make_cfg("planner=ol"), record(0, final=False), record(1, cause="service"))
+    scenario(make_cfg("planner=cl", "planner.horizon=2"), record(0, goal=False, task=False))
+    scenario(make_cfg("env=ycb_easy", "planner=cl_half_nws"), record(0, cause="service"))
+    # CFP counts a trial the motion stack broke (it has a final plan), not one the service broke
+    scenario(
+        make_cfg("planner=cl_full"),
+        record(0, corrections=(1, 2, 1, 8)), record(1, final=False, cause="motion"),
+        record(2, cause="service"),
+    )  # fmt: skip
 
     table = summary_mod.from_mlflow(uri)
     assert list(table.columns) == list(summary_mod.COLUMNS)
     assert table[["env", "planner"]].values.tolist() == [
-        ["cube_easy", "OL"], ["cube_easy", "CL-S"], ["cube_easy", "cl"], ["ycb_easy", "CL-H-NWS"]
+        ["cube_easy", "OL"], ["cube_easy", "CL-F"], ["cube_easy", "CL-S"], ["cube_easy", "CL-N2"],
+        ["ycb_easy", "CL-H-NWS"],
     ]  # fmt: skip
-    short = table[table["planner"] == "CL-S"].iloc[0]
-    assert short["scenario_run"] == new and short["scenario_run"] != old
-    assert (short["GAR"], short["pos"], short["pos_possible"]) == (1.0, 2, 2)
-    ol = table[table["planner"] == "OL"].iloc[0]
-    assert pd.isna(ol["PCR"]) and (ol["n_valid"], ol["n_invalid"]) == (1, 1)
+    rows = {r["planner"]: r for _, r in table.iterrows()}
+    cl_s = rows["CL-S"]
+    assert cl_s["scenario_run"] == latest
+    assert (cl_s["GAR"], cl_s["n_valid"], cl_s["n_invalid"]) == (1.0, 2, 0)
+    assert rows["CL-N2"]["GAR"] == 0.0 and rows["CL-N2"]["scenario"] != cl_s["scenario"]
+    ol = rows["OL"]
+    assert pd.isna(ol["PCR"]) and (ol["n_valid"], ol["n_invalid"], ol["cfp_n"]) == (1, 1, 1)
+    assert ol["CFP"] == 0.0
+    cl_f = rows["CL-F"]
+    assert (cl_f["n_valid"], cl_f["n_invalid"], cl_f["cfp_n"], cl_f["CFP"]) == (1, 2, 2, 0.5)
+    assert (cl_f["GAR"], cl_f["pos"], cl_f["pos_possible"], cl_f["PCR"]) == (1.0, 1, 2, 0.5)
+    nothing = rows["CL-H-NWS"]
+    assert pd.isna(nothing["GAR"]) and pd.isna(nothing["CFP"]) and nothing["n_valid"] == 0
 
     out = tmp_path / "summary.csv"
     summary_mod.write(table, out)
     lines = out.read_text().splitlines()
     assert lines[0] == ",".join(summary_mod.COLUMNS)
-    assert lines[1].startswith("cube_easy,oracle,OL,0.5,0.25,0.5,,0.1,1,0,0,1,10,1,")
+    assert lines[1].startswith("cube_easy,oracle,OL,1,1,0,,,1,1,1,0,0,0,0,")
     back = summary_mod.read(out)
     pd.testing.assert_frame_equal(back, table, check_dtype=False)
 
@@ -64,8 +92,29 @@ def test_summary_from_mlflow(make_cfg, tmp_path):
          "--out", str(tmp_path / "cli.csv")],
         cwd=ROOT, capture_output=True, text=True, check=True,
     )  # fmt: skip
-    assert "4 rows" in run.stdout
+    assert "5 rows" in run.stdout
     assert (tmp_path / "cli.csv").read_text() == out.read_text()
+
+
+def test_scenarios_with_the_same_labels_keep_their_own_rows(make_cfg, tmp_path):
+    scenario(make_cfg("render.width=320"), record(0))
+    scenario(make_cfg("render.width=640"), record(0, goal=False, task=False))
+    table = summary_mod.from_mlflow(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert len(table) == 2 and table["model"].str.startswith("oracle#").all()
+    assert table["model"].nunique() == 2 and sorted(table["GAR"]) == [0.0, 1.0]
+
+
+def test_model_and_planner_labels_say_the_values():
+    from vlmplan.scenario import model_label, planner_label
+
+    assert planner_label("closed_loop", "short", False) == "CL-S-NWS"
+    assert planner_label("closed_loop", 3, True) == "CL-N3"
+    assert planner_label("open_loop", None, False) == "OL"
+    assert (
+        model_label({"id": "litellm", "name": "openai/gpt-4o", "timeout": 5.0}) == "openai/gpt-4o"
+    )
+    noisy = {"id": "noisy_oracle", "swap_prob": 0.5, "jitter": 0.05, "num_retries": 0}
+    assert model_label(noisy) == "noisy_oracle[swap_prob=0.5]"
 
 
 def test_summary_of_nothing_says_so(tmp_path):

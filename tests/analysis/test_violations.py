@@ -10,6 +10,8 @@ def record(model, planner, queries, valid=True):
         "env": "cube_easy",
         "model": model,
         "planner": planner,
+        "model_label": model,
+        "planner_label": {"cl_short": "CL-S", "ol": "OL"}[planner],
         "valid": valid,
         "queries": [
             {"violations": None if q is None else len(q), "violated_rules": q or []}

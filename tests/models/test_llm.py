@@ -11,7 +11,7 @@ import pytest
 from tests.conftest import compose_config
 from tests.fakeserver import FakeServer, Truncated, completion
 from vlmplan.models import build_model
-from vlmplan.models.base import ModelConfigError, ModelServiceError, Query
+from vlmplan.models.base import ModelConfigError, ModelFatalError, ModelServiceError, Query
 from vlmplan.models.llm import LiteLLMModel
 from vlmplan.models.oracle import OracleModel
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
@@ -195,7 +195,7 @@ def test_refusals_and_client_errors_are_not_retried(tmp_path):
         assert _model(server.url, tmp_path).complete(Query(messages("x", None), None)).text == ""
     with (
         FakeServer(lambda body, n: (401, {"error": {"message": "bad key"}})) as server,
-        pytest.raises(ModelServiceError, match="AuthenticationError"),
+        pytest.raises(ModelFatalError, match="the key was refused.*AuthenticationError"),
     ):
         _model(server.url, tmp_path).complete(Query(messages("x", None), None))
     assert len(server.requests) == 1

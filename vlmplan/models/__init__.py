@@ -13,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vlmplan.models.base import (
     ModelConfigError,
+    ModelFatalError,
     ModelServiceError,
     PlannerModel,
     PlanningContext,
@@ -35,6 +36,7 @@ def build_model(cfg: DictConfig, cache_dir: str | None, **extra: Any) -> Planner
 
 __all__ = [
     "ModelConfigError",
+    "ModelFatalError",
     "ModelServiceError",
     "PlannerModel",
     "PlanningContext",

@@ -17,6 +17,11 @@ class ModelServiceError(RuntimeError):
     """The model's service failed (after retries): the trial is invalid, not the planner's fault."""
 
 
+class ModelFatalError(RuntimeError):
+    """A failure no retry can fix (a refused key, an unknown model, a request the service
+    rejects as malformed): the job stops at once, naming the cause and what to change."""
+
+
 class ModelConfigError(ValueError):
     """A model that cannot run as configured (a missing key, a missing package)."""
 
@@ -50,6 +55,7 @@ class Reply:
     cache_hit: bool = False
     latency_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    finish_reason: str | None = None  # as the service reported it; None where it has none
 
 
 class PlannerModel(Protocol):

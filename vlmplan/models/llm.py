@@ -2,7 +2,10 @@
 
 litellm is imported on first use (about 3 s), with its bundled price table (it would fetch one
 from the internet otherwise). Retries with exponential back-off on rate limits, timeouts,
-connection and server errors; when they run out the trial becomes invalid, with the reason.
+connection and server errors, and on an empty completion (no text, no tool call, no completion
+token: the server failed); when they run out the trial becomes invalid, with the reason. A
+failure no retry can fix (a refused key, an unknown model, a rejected request) raises
+:class:`ModelFatalError`, which stops the job.
 """
 
 from __future__ import annotations
@@ -14,7 +17,13 @@ import time
 from typing import Any
 
 from vlmplan.credentials import redact
-from vlmplan.models.base import ModelConfigError, ModelServiceError, Query, Reply
+from vlmplan.models.base import (
+    ModelConfigError,
+    ModelFatalError,
+    ModelServiceError,
+    Query,
+    Reply,
+)
 from vlmplan.models.cache import ResponseCache, request_key
 
 log = logging.getLogger(__name__)
@@ -86,9 +95,10 @@ class LiteLLMModel:
                     True,
                     0.0,
                     {"cached_cost_usd": hit.get("cost_usd", 0.0)},
+                    finish_reason=hit.get("finish_reason"),
                 )
         reply = self._call(request)
-        if self.cache is not None and key is not None:
+        if self.cache is not None and key is not None and reply.text:  # never an empty reply
             self.cache.put(
                 key,
                 str(self.name),
@@ -97,15 +107,40 @@ class LiteLLMModel:
                     "prompt_tokens": reply.prompt_tokens,
                     "completion_tokens": reply.completion_tokens,
                     "cost_usd": reply.cost_usd,
+                    "finish_reason": reply.finish_reason,
                 },
             )
         return reply
+
+    @property
+    def endpoint(self) -> str:
+        return self.api_base or f"{str(self.name).split('/')[0]} (the provider's endpoint)"
+
+    def _fatal(self, err: BaseException, status: int | None) -> ModelFatalError:
+        """The message for a failure no retry can fix: the cause and the setting to change."""
+        what = _describe(err)
+        if status in (401, 403):
+            var = self.api_key_env or _PROVIDER_KEYS.get(str(self.name).split("/")[0])
+            fix = (
+                f"check the key in the environment variable {var}"
+                if var
+                else "set model.api_key_env to the variable that holds the server's key"
+            )
+            cause = "the key was refused" if status == 401 else "the key may not use this model"
+        elif status == 404:
+            cause = f"model.name={self.name} is not known at {self.endpoint}"
+            fix = "check model.name (and model.api_base)"
+        else:
+            cause = "the request was rejected as invalid"
+            fix = "check the model.* settings (model.name, model.max_tokens, model.images)"
+        return ModelFatalError(f"{self.id}: {cause} ({what}); {fix}")
 
     def _call(self, request: dict[str, Any]) -> Reply:
         litellm = import_litellm()
         retryable: tuple[type[BaseException], ...] = (
             *_retryable_errors(litellm),
             MalformedResponse,
+            EmptyCompletion,
         )
         kwargs: dict[str, Any] = dict(request, timeout=self.timeout, num_retries=0)
         if self.api_base:
@@ -116,11 +151,16 @@ class LiteLLMModel:
             kwargs.setdefault("api_key", "none")  # a local server that checks no key
         last: BaseException | None = None
         start = time.perf_counter()
+        fatal = _fatal_errors(litellm)
         for attempt in range(self.num_retries + 1):
             try:
                 response = litellm.completion(**kwargs)
-                text = redact(_content(response))  # a key echoed by a server is never stored
+                text, finish_reason = _content(response)
+                text = redact(text)  # a key echoed by a server is never stored
                 usage = getattr(response, "usage", None)
+                completion_tokens = int(getattr(usage, "completion_tokens", 0) or 0)
+                if not text.strip() and completion_tokens <= 0:
+                    raise EmptyCompletion(f"empty completion from {self.endpoint}")
                 try:
                     cost = float(litellm.completion_cost(completion_response=response) or 0.0)
                 except Exception:
@@ -128,11 +168,16 @@ class LiteLLMModel:
                 return Reply(
                     text,
                     int(getattr(usage, "prompt_tokens", 0) or 0),
-                    int(getattr(usage, "completion_tokens", 0) or 0),
+                    completion_tokens,
                     cost,
                     False,
                     time.perf_counter() - start,
+                    finish_reason=finish_reason,
                 )
+            except fatal as err:
+                if not isinstance(err, _not_fatal(litellm)):
+                    raise self._fatal(err, getattr(err, "status_code", None)) from err
+                raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
             except retryable as err:
                 last = err
                 if attempt < self.num_retries:
@@ -149,8 +194,9 @@ class LiteLLMModel:
             except Exception as err:  # not worth retrying: authentication, a bad request, ...
                 raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
         assert last is not None
+        reason = str(last) if isinstance(last, EmptyCompletion) else _describe(last)
         raise ModelServiceError(
-            f"{self.id}: gave up after {self.num_retries + 1} attempts: {_describe(last)}"
+            f"{self.id}: gave up after {self.num_retries + 1} attempts: {reason}"
         ) from last
 
 
@@ -158,15 +204,55 @@ class MalformedResponse(Exception):
     """A completion without the parts every completion has (the service's fault, retried)."""
 
 
-def _content(response: Any) -> str:
-    """The message text; empty for a null content (a refusal: the model's own answer)."""
+class EmptyCompletion(Exception):
+    """A 200 reply with no content, no tool call and no completion token: the server failed
+    (self-hosted servers do this under memory pressure), so it is retried like a 5xx."""
+
+
+# The variable each provider's key is read from when the preset names none.
+_PROVIDER_KEYS = {
+    "openai": "OPENAI_API_KEY",
+    "gemini": "GEMINI_API_KEY",
+    "anthropic": "ANTHROPIC_API_KEY",
+    "deepinfra": "DEEPINFRA_API_KEY",
+}
+
+
+def _content(response: Any) -> tuple[str, str | None]:
+    """The message text and the finish reason. A plan sent only as a tool call is read from the
+    call's arguments; a null content with no tool call is empty text."""
     try:
-        choices = response.choices
-        message = choices[0].message
+        choice = response.choices[0]
+        message = choice.message
     except (AttributeError, IndexError, TypeError):
         raise MalformedResponse("malformed response: no choices[0].message") from None
+    reason = getattr(choice, "finish_reason", None)
+    reason = str(reason) if reason is not None else None
     text = getattr(message, "content", None)
-    return text if isinstance(text, str) else ("" if text is None else str(text))
+    text = text if isinstance(text, str) else ("" if text is None else str(text))
+    if not text.strip():
+        calls = getattr(message, "tool_calls", None) or []
+        arguments = [getattr(getattr(c, "function", None), "arguments", None) for c in calls]
+        text = "\n".join(a for a in arguments if isinstance(a, str))
+    return text, reason
+
+
+def _fatal_errors(litellm) -> tuple[type[BaseException], ...]:
+    """What no retry fixes: 400 (a request the service rejects), 401, 403, 404, 422."""
+    names = (
+        "AuthenticationError",
+        "PermissionDeniedError",
+        "NotFoundError",
+        "BadRequestError",
+        "UnprocessableEntityError",
+    )
+    return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
+
+
+def _not_fatal(litellm) -> tuple[type[BaseException], ...]:
+    """Bad requests that belong to one query, not to the configuration: the trial is invalid."""
+    names = ("ContextWindowExceededError", "ContentPolicyViolationError")
+    return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
 
 
 def _retryable_errors(litellm) -> tuple[type[BaseException], ...]:

@@ -77,6 +77,8 @@ class SmolLM2Model:
                 out = model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
             new = out[0, inputs["input_ids"].shape[1] :]
             text = tokenizer.decode(new, skip_special_tokens=True)
+            stopped = new.shape[0] > 0 and int(new[-1]) == tokenizer.eos_token_id
+        cut = new.shape[0] >= self.max_new_tokens and not stopped
         return Reply(
             text,
             int(inputs["input_ids"].shape[1]),
@@ -84,4 +86,5 @@ class SmolLM2Model:
             0.0,
             False,
             time.perf_counter() - start,
+            finish_reason="length" if cut else "stop",
         )

@@ -9,12 +9,21 @@ from dataclasses import dataclass, field
 
 from vlmplan.credentials import redact
 from vlmplan.metrics import trial_metrics, violation_flags
-from vlmplan.models.base import ModelServiceError, PlannerModel, PlanningContext, Query
+from vlmplan.models.base import (
+    ModelFatalError,
+    ModelServiceError,
+    PlannerModel,
+    PlanningContext,
+    Query,
+    Reply,
+)
 from vlmplan.motion.executor import MotionExecutor
 from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
 from vlmplan.planning import prompts
+from vlmplan.planning.pairing import FirstAnswers, answer_key
 from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
 from vlmplan.render import SceneRenderer
+from vlmplan.scenario import Scenario
 from vlmplan.tasks.rules import PlaceEvent
 from vlmplan.tasks.sampling import initial_condition
 from vlmplan.tasks.scene import Scene
@@ -22,6 +31,8 @@ from vlmplan.tasks.spec import TaskSpec
 from vlmplan.tasks.state_text import domain_description, state_text
 
 log = logging.getLogger(__name__)
+# Finish reasons that mean the text is the model's whole answer; "length" means it was cut.
+ANSWERED = ("stop", "tool_calls", "function_call", "eos", "end_turn")
 
 
 @dataclass(frozen=True)
@@ -64,6 +75,7 @@ class _Trace:
     generation_failures: int = 0
     model_s: float = 0.0
     render_s: float = 0.0
+    first_plan_from: str = "fresh"
 
 
 class TrialRunner:
@@ -78,8 +90,12 @@ class TrialRunner:
         height: int = 480,
         max_plan_actions: int = 200,
         video_fps: float = 0.0,
+        scenario: Scenario | None = None,
+        first_answers: FirstAnswers | None = None,
     ) -> None:
         self.task = task
+        self.scenario = scenario
+        self.first_answers = first_answers  # None: every trial asks its first query itself
         self.model = model
         self.planner = planner
         self.scene = Scene(task)
@@ -109,7 +125,7 @@ class TrialRunner:
         scene.reset(initial_condition(task, index).as_dict())
         self.executor.reset()
         trace = _Trace()
-        invalid_reason = ""
+        invalid_reason = invalid_cause = ""
         end_reason = ""
         plan: list[Action] | None = None
         outcomes: list[tuple[bool, str]] = []
@@ -176,15 +192,19 @@ class TrialRunner:
                 assert replan
                 kind = prompts.CLOSED_LOOP if planner.warm_start else prompts.CLOSED_LOOP_NWS
                 plan = self._ask(trace, index, kind, plan, outcomes)
+        except ModelFatalError:
+            raise  # no trial can run as configured: the job stops
         except ModelServiceError as err:
             invalid_reason = redact(f"model service failed: {err}")
-            end_reason = "invalid"
+            invalid_cause = "service"
         except _Invalid as err:
             invalid_reason = str(err)
-            end_reason = "invalid"
+            invalid_cause = "motion"
         except Exception as err:  # a bug or a library fault is never the planner's doing
             log.exception("trial %d: internal error", index)
             invalid_reason = redact(f"internal error: {type(err).__name__}: {err}")[:500]
+            invalid_cause = "internal"
+        if invalid_reason:
             end_reason = "invalid"
 
         goal = self._goal_achieved()
@@ -219,6 +239,9 @@ class TrialRunner:
             render_s=trace.render_s,
             robot_s=sum(a.robot_s for a in trace.actions),
             notes=tuple(trace.notes),
+            scenario=self.scenario.key if self.scenario else "",
+            invalid_cause=invalid_cause,
+            first_plan_from=trace.first_plan_from if trace.queries else "",
         )
         if trace.frames:
             trace.images["motion.gif"] = _gif(trace.frames, self.video_fps)
@@ -291,8 +314,21 @@ class TrialRunner:
             index,
             kind,
         )
-        reply = self.model.complete(Query(prompts.messages(prompt, views), context))
+        query = Query(prompts.messages(prompt, views), context)
+        reused_from = None
+        if index == 0 and self.first_answers is not None and self.scenario is not None:
+            # Every planner's first plan is the one answer to the open-loop prompt (protocol).
+            reply, reused_from = self.first_answers.answer(
+                answer_key(self.scenario.pair_key, trial, prompt),
+                f"{self.scenario.label} trial {trial:02d} (scenario {self.scenario.key})",
+                lambda: self.model.complete(query),
+            )
+            trace.first_plan_from = reused_from or "fresh"
+        else:
+            reply = self.model.complete(query)
         trace.model_s += reply.latency_s
+        if reply.finish_reason not in (None, "length", *ANSWERED):
+            trace.notes.append(f"query {index}: finish_reason {reply.finish_reason!r}")
         image_names: tuple[str, ...] = ()
         if views is not None:
             image_names = (f"q{index:02d}_front.png", f"q{index:02d}_top.png")
@@ -300,7 +336,7 @@ class TrialRunner:
         plan: list[Action] | None
         note = None
         try:
-            plan = parse_plan(reply.text)
+            plan = _parse(reply)
             if len(plan) > self.max_plan_actions:
                 size = f"at least {len(plan)}" if len(plan) >= MAX_ACTIONS else str(len(plan))
                 note = f"plan of {size} actions cut to max_plan_actions={self.max_plan_actions}"
@@ -342,9 +378,20 @@ class TrialRunner:
                 cache_hit=reply.cache_hit,
                 latency_s=reply.latency_s,
                 render_s=render_s,
+                finish_reason=reply.finish_reason,
+                reused_from=reused_from,
             )
         )
         return plan
+
+
+def _parse(reply: Reply) -> list[Action]:
+    """The reply's plan; a reply cut at the token limit is never run as a shorter plan."""
+    if reply.finish_reason == "length":
+        raise PlanParseError(
+            "truncated: the reply was cut at the token limit (finish_reason length)"
+        )
+    return parse_plan(reply.text)
 
 
 def _gif(frames: list, fps: float) -> bytes:

@@ -1,0 +1,129 @@
+"""What a job measures: its scenario, with a readable label and a stable key.
+
+A scenario is everything that changes what is measured: the task, the model (its id and every
+value that changes its answers), the planner (kind, horizon N, warm start) and the protocol
+settings that shape a query or an action (render size, plan cap, motion options). Two jobs with
+the same key measure the same thing, so their trials are merged by initial condition; two jobs
+with different keys never are. Keys that only say *how* a job runs (trials, workers, tracking,
+cache, time-outs, retries, where a key is read from) are left out.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+# Top-level keys that do not change what a trial measures.
+NOT_MEASURED = ("trials", "trial_workers", "rerun", "tracking", "cache", "record", "env_file")
+# Model keys that change how a request is sent, never what it answers.
+MODEL_NOT_MEASURED = (
+    "timeout",
+    "trial_timeout",
+    "num_retries",
+    "backoff_base_s",
+    "retry_budget_s",
+    "retry_after_max_s",
+    "api_key_env",
+    "tracking_uri",
+    "expect_env",
+    "expect_planner",
+)
+# Models whose id says nothing about what answers: labelled by their model string.
+GENERIC_MODELS = ("litellm",)
+HORIZON_LETTERS = {"full": "F", "half": "H", "short": "S"}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One scenario: labels for people, a key for the store."""
+
+    env: str
+    model_label: str
+    planner_label: str
+    key: str  # 16 hex digits, stable across processes and machines
+    pair_key: str  # the part shared by every planner of the same task and model (OL -> CL)
+
+    @property
+    def label(self) -> str:
+        return f"{self.env}/{self.model_label}/{self.planner_label}"
+
+
+def planner_label(kind: str, horizon: str | int | None, warm_start: bool) -> str:
+    """``OL``; ``CL-F``/``CL-H``/``CL-S`` by horizon name, ``CL-N<n>`` for a number; ``-NWS``
+    when not warm-started (the study's six names where they apply)."""
+    if kind == "open_loop":
+        return "OL"
+    if isinstance(horizon, str) and horizon in HORIZON_LETTERS:
+        base = "CL-" + HORIZON_LETTERS[horizon]
+    else:
+        base = f"CL-N{horizon}"
+    return base if warm_start else base + "-NWS"
+
+
+def _measured_model(model: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in model.items() if k not in MODEL_NOT_MEASURED and k != "_target_"}
+
+
+def _preset(model_id: str) -> dict[str, Any]:
+    """The model preset's values (``conf/model/<id>.yaml`` over the schema's defaults)."""
+    from vlmplan.config import ModelConfig
+
+    schema = OmegaConf.structured(ModelConfig)
+    path = CONF_DIR / "model" / f"{model_id}.yaml"
+    if path.exists():
+        schema = OmegaConf.merge(schema, OmegaConf.load(path))
+    data = OmegaConf.to_container(schema, resolve=False, throw_on_missing=False)
+    assert isinstance(data, dict)
+    return {str(k): v for k, v in data.items()}
+
+
+def model_label(model: dict[str, Any]) -> str:
+    """The model id (its model string where the id is generic), then the answer-changing values
+    that differ from the model's preset: ``noisy_oracle[swap_prob=0.5]``."""
+    model_id = str(model["id"])
+    generic = model_id in GENERIC_MODELS and model.get("name")
+    base = str(model["name"]) if generic else model_id
+    preset = _preset(model_id)
+    changed = sorted(
+        f"{k}={v}"
+        for k, v in _measured_model(model).items()
+        if k != "id" and not (generic and k == "name") and preset.get(k, "??") != v
+    )
+    return f"{base}[{','.join(changed)}]" if changed else base
+
+
+def _digest(value: Any) -> str:
+    blob = json.dumps(value, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode("utf-8")).hexdigest()[:16]
+
+
+def scenario_of(cfg: DictConfig) -> Scenario:
+    """The scenario a composed config measures."""
+    data = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(data, dict)
+    for key in NOT_MEASURED:
+        data.pop(key, None)
+    model = _measured_model(dict(data.pop("model")))
+    planner = dict(data.pop("planner"))
+    kind = planner["kind"]
+    closed = kind == "closed_loop"
+    horizon = planner["horizon"] if closed else None
+    warm = bool(planner["warm_start"]) if closed else False
+    settings = {k: v for k, v in data.items() if k != "env"}  # render, max_plan_actions, motion
+    env = str(cfg.env.id)
+    pair_key = _digest({"env": env, "model": model, "settings": settings})
+    planner_part = {"kind": kind, "horizon": horizon, "warm_start": warm}
+    return Scenario(
+        env=env,
+        model_label=model_label(OmegaConf.to_container(cfg.model, resolve=True)),  # type: ignore[arg-type]
+        planner_label=planner_label(kind, horizon, warm),
+        key=_digest({"pair": pair_key, "planner": planner_part}),
+        pair_key=pair_key,
+    )
