@@ -202,7 +202,23 @@ def pair_observation(
         "lower_is_better": metric in LOWER_IS_BETTER,
         "holm": use_holm,
         **_note(tests),
+        **(_first_plans(summary, pairs) if question == "cl_vs_ol" else {}),
         "tests": [t.as_dict() for t in tests],
+    }
+
+
+def _first_plans(summary: pd.DataFrame, pairs: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """How many CL trials share their first plan with the OL trial of the same initial
+    condition (the paired design), where the summary says (one made from a store)."""
+    if "first_plan_pairs" not in summary.columns:
+        return {}
+    rows = summary[summary["planner"].isin([a for a, _ in pairs])]
+    rows = rows[rows["first_plan_pairs"].notna()]
+    if rows.empty:
+        return {}
+    return {
+        "first_plan_pairs": int(rows["first_plan_pairs"].sum()),
+        "first_plan_shared": int(rows["first_plan_shared"].sum()),
     }
 
 
@@ -311,6 +327,11 @@ def sentence(obs: dict[str, Any]) -> str:
         )
     if obs["undefined"]:
         text += f" Left out: {obs['undefined']} where the rate is undefined."
+    if "first_plan_pairs" in obs:
+        text += (
+            f" Paired: {obs['first_plan_shared']} of {obs['first_plan_pairs']} CL-F trials start "
+            "from their OL trial's first plan."
+        )
     if obs.get("note"):
         text += f" Note: {obs['note']}."
     if obs["holm"]:

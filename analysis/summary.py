@@ -19,9 +19,10 @@ log = logging.getLogger(__name__)
 
 RATES = ("GAR", "TCR", "CFP", "PCR", "NCR")
 COUNTS = ("pos", "pos_possible", "neg", "neg_possible")
+PAIRING = ("first_plan_pairs", "first_plan_shared")  # trials paired with OL; sharing its plan
 COLUMNS = (
     "env", "model", "planner", *RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS,
-    "scenario", "scenario_run",
+    *PAIRING, "scenario", "scenario_run",
 )  # fmt: skip
 REQUIRED = ("env", "model", "planner", *RATES, "n_valid")
 
@@ -49,8 +50,10 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
     stands), different scenarios never are."""
     from vlmplan.metrics import scenario_metrics
     from vlmplan.tracking import (
+        FIRST_ANSWER,
         KIND,
         MODEL_LABEL,
+        PAIR,
         PARENT,
         PLANNER_LABEL,
         SCENARIO,
@@ -83,13 +86,22 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
             "out; run their sweeps again to include them",
             unkeyed,
         )
+    latest = {key: latest_by_trial(trial_runs) for key, trial_runs in by_scenario.items()}
+
+    def first_answers(key: str) -> dict[int, str]:
+        return {i: r.data.tags.get(FIRST_ANSWER, "") for i, r in latest[key].items()}
+
+    open_loop = {  # pair key -> the OL scenario's first answer per trial
+        r.data.tags[PAIR]: first_answers(key)
+        for key, trials in latest.items()
+        for r in list(trials.values())[:1]
+        if r.data.tags.get(PLANNER_LABEL) == "OL" and r.data.tags.get(PAIR)
+    }
     rows = []
     for key, trial_runs in by_scenario.items():
         newest = max(trial_runs, key=lambda r: (r.info.start_time, r.info.run_id))
         tags = newest.data.tags
-        metrics = scenario_metrics(
-            [outcome_from_run(r) for r in latest_by_trial(trial_runs).values()]
-        )
+        metrics = scenario_metrics([outcome_from_run(r) for r in latest[key].values()])
         row: dict[str, object] = {
             "env": newest.data.params["env"],
             "model": tags[MODEL_LABEL],
@@ -98,6 +110,14 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
         values = metrics.as_dict()
         row.update({k: math.nan if values[k] is None else values[k] for k in RATES})
         row.update({k: values[k] for k in ("n_valid", "n_invalid", "cfp_n", *COUNTS)})
+        ol = open_loop.get(tags.get(PAIR, "")) if tags.get(PLANNER_LABEL) != "OL" else None
+        if ol is not None:  # the OL -> CL pairing: trials of both, and those sharing a first plan
+            mine = first_answers(key)
+            both = [i for i in mine if i in ol]
+            row["first_plan_pairs"] = len(both)
+            row["first_plan_shared"] = sum(bool(mine[i]) and mine[i] == ol[i] for i in both)
+        else:
+            row["first_plan_pairs"] = row["first_plan_shared"] = math.nan
         row.update({"scenario": key, "scenario_run": tags.get(PARENT, "")})
         rows.append(row)
     if not rows:
@@ -151,7 +171,7 @@ def read(path: str | Path) -> pd.DataFrame:
     missing = [c for c in REQUIRED if c not in summary.columns]
     if missing:
         raise SummaryError(f"{path}: missing columns {missing}; a summary needs {list(REQUIRED)}")
-    for column in (*RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS):
+    for column in (*RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS, *PAIRING):
         if column in summary.columns:
             summary[column] = pd.to_numeric(summary[column], errors="coerce")
     # An external summary may leave out the invalid trials (then none) and CFP's denominator

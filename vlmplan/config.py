@@ -31,7 +31,8 @@ class ModelConfig:
     num_retries: int = 4
     backoff_base_s: float = 1.0  # the first retry's wait; doubled for each further one
     temperature: float = 0.0
-    max_tokens: int = 4096
+    max_tokens: int = 4096  # the reply's limit; a thinking model's thinking counts against it
+    thinking_budget: int | None = None  # a thinking model's thinking tokens (litellm `thinking`)
     images: bool = True  # send the two views; a text-only model drops them
     # noisy_oracle: seeded, synthetic mistakes
     seed: int = 0

@@ -48,9 +48,10 @@ SCENARIO, LABEL, MODEL_LABEL, PLANNER_LABEL = (
     "vlmplan.model_label",
     "vlmplan.planner_label",
 )
-FIRST_ANSWER, FIRST_FROM, PID, HOST = (
+FIRST_ANSWER, FIRST_FROM, PAIR, PID, HOST = (
     "vlmplan.first_answer",
     "vlmplan.first_plan_from",
+    "vlmplan.pair",
     "vlmplan.pid",
     "vlmplan.host",
 )
@@ -271,6 +272,7 @@ class Tracker:
             LABEL: scenario.label,
             MODEL_LABEL: scenario.model_label,
             PLANNER_LABEL: scenario.planner_label,
+            PAIR: scenario.pair_key,
             PID: str(os.getpid()),
             HOST: socket.gethostname(),
         }

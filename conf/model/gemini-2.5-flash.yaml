@@ -2,3 +2,7 @@ id: gemini-2.5-flash
 _target_: vlmplan.models.llm.LiteLLMModel
 name: gemini/gemini-2.5-flash
 api_key_env: GEMINI_API_KEY
+# Gemini 2.5 thinks before it answers, and its thinking counts against max_tokens: a fixed
+# thinking budget leaves 4096 tokens for the plan itself (docs/protocol.md, "Models").
+max_tokens: 8192
+thinking_budget: 4096

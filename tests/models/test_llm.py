@@ -50,6 +50,11 @@ def test_provider_presets_send_both_images_at_temperature_zero(preset, key, path
         assert [i["mime_type"] for i in images] == ["image/png", "image/png"]
         assert [base64.b64decode(i["data"]) for i in images] == [PNG + b"front", PNG + b"top"]
         assert body["generationConfig"]["temperature"] == 0
+        # its thinking counts against the output limit: a fixed budget leaves room for a plan
+        generation = body["generationConfig"]
+        assert generation["thinkingConfig"]["thinkingBudget"] == 4096
+        limit = generation.get("maxOutputTokens", generation.get("max_output_tokens"))
+        assert limit - 4096 >= 4096
     else:
         content = body["messages"][0]["content"]
         urls = [c["image_url"]["url"] for c in content if c["type"] == "image_url"]

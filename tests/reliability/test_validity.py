@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from analysis import summary as summary_mod
+from analysis.observations import observations, sentence
 from tests.fakeserver import FakeServer, completion
 from tests.test_tracking import by_kind, runs
 from vlmplan.run import run_scenario
@@ -193,6 +194,14 @@ def test_closed_loop_starts_from_open_loops_answer_with_the_cache_off(make_cfg, 
     trials = by_kind(runs(f"sqlite:///{tmp_path / 'mlflow.db'}")[1], "trial")
     first = {r.data.tags["vlmplan.first_answer"] for r in trials}
     assert len(first) == 3  # one first answer per initial condition, shared by both planners
+    table = summary_mod.from_mlflow(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    row = table[table["planner"] == "CL-F"].iloc[0]
+    assert (row["first_plan_pairs"], row["first_plan_shared"]) == (3, 3)
+    (obs,) = [
+        o for o in observations(table) if o["question"] == "cl_vs_ol" and o["metric"] == "GAR"
+    ]
+    assert (obs["first_plan_pairs"], obs["first_plan_shared"]) == (3, 3)
+    assert "Paired: 3 of 3 CL-F trials start from their OL trial's first plan." in sentence(obs)
 
 
 # -- 4. replies that are not a complete plan -----------------------------------------------------

@@ -57,6 +57,8 @@ class LiteLLMModel:
         self.num_retries = int(options.get("num_retries", 4))
         self.temperature = float(options.get("temperature", 0.0))
         self.max_tokens = int(options.get("max_tokens", 4096))
+        budget = options.get("thinking_budget")
+        self.thinking_budget = int(budget) if budget is not None else None
         self.takes_images = bool(options.get("images", True))
         self.cache = ResponseCache(cache_dir) if cache_dir and self.temperature == 0.0 else None
         self.backoff_base_s = float(options.get("backoff_base_s", BACKOFF_BASE_S))
@@ -72,12 +74,15 @@ class LiteLLMModel:
         return {"model_string": str(self.name), "endpoint": self.api_base or "provider default"}
 
     def _request(self, query: Query) -> dict[str, Any]:
-        return {
+        request: dict[str, Any] = {
             "model": self.name,
             "messages": query.messages,
             "temperature": self.temperature,
             "max_tokens": self.max_tokens,
         }
+        if self.thinking_budget is not None:
+            request["thinking"] = {"type": "enabled", "budget_tokens": self.thinking_budget}
+        return request
 
     def complete(self, query: Query) -> Reply:
         request = self._request(query)
