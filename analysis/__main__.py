@@ -24,6 +24,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--summary", required=True, type=Path)
     r.add_argument("--out", required=True, type=Path, help="directory for the report")
     r.add_argument("--holm", action="store_true", help="Holm-correct across scenarios")
+    r.add_argument(
+        "--tracking-uri", help="the store the summary came from (scene figure); default as summary"
+    )
+    r.add_argument("--experiment", default="vlmplan")
 
     o = commands.add_parser("observations", help="the study's comparisons from a summary")
     o.add_argument("--summary", required=True, type=Path)
@@ -45,7 +49,13 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "report":
             from analysis.report import write_report
 
-            written = write_report(summary_mod.read(args.summary), args.out, args.holm)
+            written = write_report(
+                summary_mod.read(args.summary),
+                args.out,
+                args.holm,
+                args.tracking_uri,
+                args.experiment,
+            )
             print(f"{args.out}: {len(written)} files")
         else:
             from analysis.observations import markdown, observations

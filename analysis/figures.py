@@ -59,11 +59,11 @@ def figure(summary: pd.DataFrame, title: str, planners: Sequence[str]):
                 p = cell(row, "GAR").proportion if row is not None else None
                 t = cell(row, "TCR").proportion if row is not None else None
                 ci = wilson_interval(p) if p is not None else None
-                rate = p.rate if p is not None and p.rate is not None else 0.0
+                rate = float(row["GAR"]) if p is not None and row is not None else 0.0  # as given
                 gar.append(rate)
-                lo.append(rate - ci[0] if ci else 0.0)
-                hi.append(ci[1] - rate if ci else 0.0)
-                tcr.append(t.rate if t is not None else float("nan"))
+                lo.append(max(0.0, rate - ci[0]) if ci else 0.0)
+                hi.append(max(0.0, ci[1] - rate) if ci else 0.0)
+                tcr.append(float(row["TCR"]) if t is not None and row is not None else float("nan"))
                 if p is None:
                     ax.text(x[len(gar) - 1], 0.03, "n/a", ha="center", fontsize=8, color="0.4")
             ax.bar(

@@ -20,7 +20,16 @@ from typing import Any
 
 import pandas as pd
 
-from analysis.stats import ALPHA, UNDEFINED, Proportion, ZTest, holm, two_proportion_ztest
+from analysis.stats import (
+    ALPHA,
+    UNDEFINED,
+    McNemar,
+    Proportion,
+    ZTest,
+    holm,
+    mcnemar_exact,
+    two_proportion_ztest,
+)
 from analysis.summary import RATES
 
 TRIAL_RATES = ("GAR", "TCR", "CFP")
@@ -92,6 +101,7 @@ class PairTest:
     b_cell: Cell
     test: ZTest
     p_adjusted: float | None = None
+    paired: McNemar | None = None  # McNemar's exact test, where per-trial outcomes are known
 
     @property
     def defined(self) -> bool:
@@ -124,6 +134,8 @@ class PairTest:
         out["p_value"] = self.test.p_value
         if self.p_adjusted is not None:
             out["p_holm"] = self.p_adjusted
+        if self.paired is not None:
+            out["mcnemar"] = self.paired.as_dict()
         if self.defined:
             out["better"] = {1: "a", -1: "b", 0: "tie"}[self.winner]
             out["significant"] = self.significant
@@ -154,11 +166,50 @@ def pair_tests(
                     test = two_proportion_ztest(ca.proportion, cb.proportion)
                 else:
                     test = UNDEFINED
-                tests.append(PairTest(env, model, a, b, metric, ca, cb, test))
+                paired = _paired(rows[a], rows[b], metric)
+                tests.append(PairTest(env, model, a, b, metric, ca, cb, test, paired=paired))
     if use_holm:
         adjusted = holm([t.test.p_value for t in tests])
         tests = [dataclasses.replace(t, p_adjusted=q) for t, q in zip(tests, adjusted, strict=True)]
     return tests
+
+
+def _paired(a: pd.Series, b: pd.Series, metric: str) -> McNemar | None:
+    """McNemar's exact test of two planners' per-trial outcomes on the same initial conditions
+    (a store-made summary's ``outcomes_<metric>`` columns); None where they are unknown."""
+    column = f"outcomes_{metric}"
+    if metric not in TRIAL_RATES or column not in a.index or column not in b.index:
+        return None
+    if not isinstance(a[column], str) or not isinstance(b[column], str):
+        return None
+    return mcnemar_exact(a[column], b[column])
+
+
+NOTE_NOT_PAIRED = (
+    "McNemar's paired test needs per-trial outcomes, which only a summary made from a store "
+    "has; not applied"
+)
+
+
+def _paired_block(tests: Sequence[PairTest], metric: str) -> dict[str, Any]:
+    """Beside the study's z-test: McNemar's exact test on the paired trials, counted over the
+    scenarios like the z-test (A better and significant: more A-only than B-only pairs)."""
+    if metric not in TRIAL_RATES:
+        return {}
+    known = [t.paired for t in tests if t.paired is not None and t.paired.p_value is not None]
+    if not known:
+        return {"paired": {"test": "mcnemar_exact", "scenarios": 0, "note": NOTE_NOT_PAIRED}}
+    return {
+        "paired": {
+            "test": "mcnemar_exact",
+            "scenarios": len(known),
+            "pairs": sum(m.pairs for m in known),
+            "a_only": sum(m.a_only for m in known),
+            "b_only": sum(m.b_only for m in known),
+            "a_better_significant": sum(m.significant() and m.a_only > m.b_only for m in known),
+            "b_better_significant": sum(m.significant() and m.b_only > m.a_only for m in known),
+        }
+    }
 
 
 def _note(tests: Sequence[PairTest]) -> dict[str, str]:
@@ -203,6 +254,7 @@ def pair_observation(
         "holm": use_holm,
         **_note(tests),
         **(_first_plans(summary, pairs) if question == "cl_vs_ol" else {}),
+        **_paired_block(tests, metric),
         "tests": [t.as_dict() for t in tests],
     }
 
@@ -327,6 +379,17 @@ def sentence(obs: dict[str, Any]) -> str:
         )
     if obs["undefined"]:
         text += f" Left out: {obs['undefined']} where the rate is undefined."
+    paired = obs.get("paired")
+    if paired and paired["scenarios"]:
+        text += (
+            f" Paired (McNemar's exact test on the same initial conditions, "
+            f"{_of(paired['scenarios'], 'scenario')}): {paired['a_only']} trials succeed only "
+            f"with the first, {paired['b_only']} only with the second; significantly better: "
+            f"the first in {paired['a_better_significant']}, the second in "
+            f"{paired['b_better_significant']}."
+        )
+    elif paired:
+        text += f" {paired['note']}."
     if "first_plan_pairs" in obs:
         text += (
             f" Paired: {obs['first_plan_shared']} of {obs['first_plan_pairs']} CL-F trials start "

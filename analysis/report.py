@@ -16,13 +16,24 @@ def to_json(found: list[dict]) -> str:
     return json.dumps(found, indent=2, allow_nan=False) + "\n"
 
 
-def write_report(summary: pd.DataFrame, out: Path, use_holm: bool = False) -> list[Path]:
-    """Tables per environment (.tex, .md, .csv), three figures and observations.json/.md."""
+def write_report(
+    summary: pd.DataFrame,
+    out: Path,
+    use_holm: bool = False,
+    tracking_uri: str | None = None,
+    experiment: str = "vlmplan",
+) -> list[Path]:
+    """Tables per environment (.tex, .md, .csv), three figures and observations.json/.md; and,
+    for a summary made from a store (``tracking_uri``, default the default store), the scene
+    figure of each task's initial and final scene."""
+    from analysis.scenes import write_scene_figure
+    from analysis.summary import default_tracking_uri
     from vlmplan.records import write_atomic
 
     out = Path(out)
     written = write_tables(summary, out)
     written += write_figures(summary, out)
+    written += write_scene_figure(summary, out, tracking_uri or default_tracking_uri(), experiment)
     found = observations(summary, use_holm)
     for name, text in (
         ("observations.json", to_json(found)),

@@ -1,4 +1,5 @@
-"""Proportions, their Wilson intervals and the two-sided two-proportion z-test (statsmodels).
+"""Proportions, their Wilson intervals, the two-sided two-proportion z-test, and McNemar's exact
+test on paired per-trial outcomes (statsmodels).
 
 Edge cases are answers, not crashes: a proportion of nothing (0 trials, nothing possible) is
 undefined, and so is any test that involves it; two proportions with no variance between them
@@ -91,3 +92,38 @@ def holm(p_values: Sequence[float | None], alpha: float = ALPHA) -> list[float |
     for (i, _), q in zip(defined, adjusted, strict=True):
         out[i] = float(q)
     return out
+
+
+@dataclass(frozen=True)
+class McNemar:
+    """McNemar's exact test of paired binary outcomes (the same initial conditions)."""
+
+    pairs: int  # trials with an outcome on both sides
+    a_only: int  # discordant: a succeeded, b failed
+    b_only: int  # discordant: b succeeded, a failed
+    p_value: float | None  # None: no pair
+
+    def significant(self, alpha: float = ALPHA) -> bool:
+        return self.p_value is not None and self.p_value < alpha
+
+    def as_dict(self) -> dict[str, int | float | None]:
+        return dict(self.__dict__)
+
+
+def mcnemar_exact(a: str, b: str) -> McNemar:
+    """Outcomes as strings indexed by initial condition: ``1`` success, ``0`` failure, anything
+    else not counted (an invalid or missing trial). Exact binomial test on the discordant pairs
+    (statsmodels ``mcnemar(exact=True)``); no discordant pair means p = 1."""
+    both = [(x, y) for x, y in zip(a, b, strict=False) if x in "01" and y in "01"]
+    a_only = sum(x == "1" and y == "0" for x, y in both)
+    b_only = sum(x == "0" and y == "1" for x, y in both)
+    if not both:
+        return McNemar(0, 0, 0, None)
+    if a_only + b_only == 0:
+        return McNemar(len(both), 0, 0, 1.0)
+    from statsmodels.stats.contingency_tables import mcnemar
+
+    concordant_1 = sum(x == y == "1" for x, y in both)
+    concordant_0 = len(both) - concordant_1 - a_only - b_only
+    result = mcnemar([[concordant_1, a_only], [b_only, concordant_0]], exact=True)
+    return McNemar(len(both), a_only, b_only, float(result.pvalue))

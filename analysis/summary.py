@@ -20,9 +20,12 @@ log = logging.getLogger(__name__)
 RATES = ("GAR", "TCR", "CFP", "PCR", "NCR")
 COUNTS = ("pos", "pos_possible", "neg", "neg_possible")
 PAIRING = ("first_plan_pairs", "first_plan_shared")  # trials paired with OL; sharing its plan
+# Per-trial outcomes for the paired test: one character per initial condition, "1" success,
+# "0" failure, "." not counted (invalid, or not run). Only a store-made summary has them.
+OUTCOMES = ("outcomes_GAR", "outcomes_TCR", "outcomes_CFP")
 COLUMNS = (
     "env", "model", "planner", *RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS,
-    *PAIRING, "scenario", "scenario_run",
+    *PAIRING, *OUTCOMES, "scenario", "scenario_run",
 )  # fmt: skip
 REQUIRED = ("env", "model", "planner", *RATES, "n_valid")
 
@@ -110,6 +113,7 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
         values = metrics.as_dict()
         row.update({k: math.nan if values[k] is None else values[k] for k in RATES})
         row.update({k: values[k] for k in ("n_valid", "n_invalid", "cfp_n", *COUNTS)})
+        row.update(_outcome_strings([outcome_from_run(r) for r in latest[key].values()]))
         ol = open_loop.get(tags.get(PAIR, "")) if tags.get(PLANNER_LABEL) != "OL" else None
         if ol is not None:  # the OL -> CL pairing: trials of both, and those sharing a first plan
             mine = first_answers(key)
@@ -118,31 +122,54 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
             row["first_plan_shared"] = sum(bool(mine[i]) and mine[i] == ol[i] for i in both)
         else:
             row["first_plan_pairs"] = row["first_plan_shared"] = math.nan
-        row.update({"scenario": key, "scenario_run": tags.get(PARENT, "")})
+        row.update({"scenario": key, "scenario_run": tags.get(PARENT, ""), "pair": tags.get(PAIR)})
         rows.append(row)
     if not rows:
         raise SummaryError(f"no finished trial run in experiment {experiment!r} of {uri}")
-    return order(_distinct_labels(pd.DataFrame(rows, columns=list(COLUMNS))))
+    _distinct_labels(rows)
+    return order(pd.DataFrame(rows, columns=list(COLUMNS)))
 
 
-def _distinct_labels(summary: pd.DataFrame) -> pd.DataFrame:
-    """Scenarios whose labels coincide (they differ in a setting the labels do not show) keep
-    their own rows: the model label gets the scenario key's first digits, with a warning."""
-    clash = summary.duplicated(["env", "model", "planner"], keep=False)
-    for i in summary.index[clash]:
-        row = summary.loc[i]
-        label = f"{row['model']}#{row['scenario'][:6]}"
-        log.warning(
-            "%s/%s/%s: more than one scenario has these labels; this one (scenario %s) is "
-            "shown as model %s",
-            row["env"],
-            row["model"],
-            row["planner"],
-            row["scenario"],
-            label,
-        )
-        summary.loc[i, "model"] = label
-    return summary
+def _outcome_strings(outcomes: list[Any]) -> dict[str, str]:
+    """The ``OUTCOMES`` columns of one scenario from its trials (``TrialOutcome``s)."""
+    from vlmplan.metrics import has_final_plan
+
+    size = max((o.trial for o in outcomes), default=-1) + 1
+    out = {}
+    for column, field, counted in (
+        ("outcomes_GAR", "goal_achieved", lambda o: o.valid),
+        ("outcomes_TCR", "task_completed", lambda o: o.valid),
+        ("outcomes_CFP", "final_plan_correct", has_final_plan),
+    ):
+        chars = ["."] * size
+        for o in outcomes:
+            if counted(o):
+                chars[o.trial] = "1" if getattr(o.metrics, field) else "0"
+        out[column] = "".join(chars)
+    return out
+
+
+def _distinct_labels(rows: list[dict[str, Any]]) -> None:
+    """Scenarios whose labels coincide differ in a setting the labels do not show (a protocol
+    setting such as ``render.width`` or ``motion.release_checks``): each such task-and-model
+    group keeps its own rows, its model label followed by its pair key's first digits (the same
+    for all of its planners, so they are still compared with each other), with a warning."""
+    groups: dict[tuple[Any, Any], set[str]] = {}
+    for row in rows:
+        groups.setdefault((row["env"], row["model"]), set()).add(row["pair"])
+    for (env, model), pairs in groups.items():
+        if len(pairs) > 1:
+            log.warning(
+                "%s/%s: %d scenario groups share these labels (they differ in a protocol "
+                "setting); shown as %s",
+                env,
+                model,
+                len(pairs),
+                ", ".join(f"{model}#{p[:6]}" for p in sorted(pairs)),
+            )
+    for row in rows:
+        if len(groups[row["env"], row["model"]]) > 1:
+            row["model"] = f"{row['model']}#{row['pair'][:6]}"
 
 
 def order(summary: pd.DataFrame) -> pd.DataFrame:
@@ -165,7 +192,9 @@ def order(summary: pd.DataFrame) -> pd.DataFrame:
 def read(path: str | Path) -> pd.DataFrame:
     """A summary CSV: ours, or an external one with at least ``REQUIRED`` columns."""
     try:
-        summary = pd.read_csv(path, dtype={"env": str, "model": str, "planner": str})
+        summary = pd.read_csv(
+            path, dtype={"env": str, "model": str, "planner": str, **dict.fromkeys(OUTCOMES, str)}
+        )
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as err:
         raise SummaryError(f"cannot read the summary {path}: {err}") from err
     missing = [c for c in REQUIRED if c not in summary.columns]

@@ -20,14 +20,15 @@ def _rate(value: float | None) -> str:
 
 
 def rows(summary: pd.DataFrame, env: str) -> list[dict[str, str]]:
-    """The table of one environment as text cells: rate, and its interval as ``lo``/``hi``."""
+    """The table of one environment as text cells: the rate as the summary gives it, and the
+    Wilson interval of its count as ``lo``/``hi``."""
     out = []
     for _, row in summary[summary["env"] == env].iterrows():
         line = {"model": row["model"], "planner": row["planner"]}
         for metric in RATES:
             p = cell(row, metric).proportion
             ci = wilson_interval(p) if p is not None else None
-            line[metric] = _rate(p.rate if p is not None else None)
+            line[metric] = _rate(float(row[metric]) if p is not None else None)  # as given
             line[f"{metric}_lo"] = _rate(ci[0] if ci else None)
             line[f"{metric}_hi"] = _rate(ci[1] if ci else None)
         line["n_valid"] = str(int(row["n_valid"]))
@@ -65,6 +66,18 @@ def markdown(summary: pd.DataFrame, env: str) -> str:
             cells.append(rate)
         cells.append(line["n_valid"])
         lines.append("| " + " | ".join(cells) + " |")
+    derived = [
+        f"{r['model']} {r['planner']}"
+        for _, r in summary[summary["env"] == env].iterrows()
+        if any(cell(r, m).on_n_valid and cell(r, m).proportion is not None for m in ("PCR", "NCR"))
+    ]
+    if derived:
+        lines += [
+            "",
+            "PCR and NCR intervals of "
+            + ", ".join(derived)
+            + " use counts derived as round(rate × # valid): the summary has no correction counts.",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -95,6 +95,7 @@ def mlflow_rate(tmp: Path, records: int) -> float:
     from tests.conftest import compose_config
     from vlmplan.models.oracle import OracleModel
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
+    from vlmplan.scenario import scenario_of
     from vlmplan.tasks import get_task
     from vlmplan.tracking import Tracker
 
@@ -109,6 +110,7 @@ def mlflow_rate(tmp: Path, records: int) -> float:
     ).run(0)
     tracker = Tracker(
         cfg,
+        scenario_of(cfg),
         {"model_string": "bench", "endpoint": "none"},
         {"horizon": None, "warm_start": False, "budget": 1},
     )
@@ -162,6 +164,7 @@ def latency_speedup(trials: int, delay: float) -> dict[str, float]:
                     f"trial_workers={workers}",
                     "tracking.enabled=false",
                     "cache.enabled=false",
+                    f"cache.dir={tmp}/w{workers}",  # nor the first answers of the other run
                 ]
             )
             start = time.perf_counter()

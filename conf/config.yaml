@@ -25,10 +25,13 @@ cache:
 render:
   width: 640
   height: 480
+motion:
+  release_checks: false  # true: reject releases after which the object tips, slides or pushes
 record:
   video: false        # true: an animated GIF of each trial's executed motion (front view)
   video_fps: 4        # frames per second of robot time
   images: true        # store the PNGs sent to the model
+  scene_views: null   # start/end front views (report's scene figure); null: if the model takes images
 
 hydra:
   run:

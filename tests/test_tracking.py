@@ -45,6 +45,7 @@ SCENARIO_PARAMS = {
     "warm_start",
     "budget",
     "trials",
+    "release_checks",
     "vlmplan_version",
     "git_commit",
     "model_string",
@@ -102,7 +103,7 @@ def test_sweep_records_scenarios_and_nested_trials_and_a_rerun_adds_nothing(tmp_
     scenarios, trials = by_kind(all_runs, "scenario"), by_kind(all_runs, "trial")
     assert len(scenarios) == 8 and len(trials) == 16
     names = {s.info.run_name for s in scenarios}
-    assert "ycb_hard/oracle/cl_half" in names
+    assert "ycb_hard/oracle/CL-H" in names
     for s in scenarios:
         assert s.info.status == "FINISHED"
         assert set(s.data.params) >= SCENARIO_PARAMS

@@ -79,10 +79,21 @@ class RenderConfig:
 
 
 @dataclass
+class MotionConfig:
+    # false (the study's semantics): a released object settles where physics puts it and the
+    # place succeeds; true (stricter): a release after which it tips, slides or pushes a
+    # neighbour is rejected and rolled back, a failed action the planner is told about
+    release_checks: bool = False
+
+
+@dataclass
 class RecordConfig:
     video: bool = False  # an animated GIF of the executed motion (front view) per trial
     video_fps: float = 4.0  # frames per second of robot time
-    images: bool = True  # store the PNGs sent to the model
+    images: bool = True  # store the PNGs sent to the model (and the scene views below)
+    # the start and end front views for the report's scene figure; null: where the model takes
+    # images (its renderer exists); true also for a text-only model (one renderer per thread)
+    scene_views: bool | None = None
 
 
 @dataclass
@@ -98,6 +109,7 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
 
 

@@ -133,6 +133,13 @@ def _run_trials(
                 cfg.record.video_fps if cfg.record.video else 0.0,
                 scenario=scenario,
                 first_answers=first_answers,
+                release_checks=cfg.motion.release_checks,
+                scene_views=cfg.record.images
+                and (
+                    model.takes_images
+                    if cfg.record.scene_views is None
+                    else bool(cfg.record.scene_views)
+                ),
             )
             with lock:
                 runners.append(local.runner)
@@ -212,6 +219,7 @@ def _run_trials(
                 "horizon": spec.horizon,
                 "warm_start": spec.warm_start,
                 "budget": spec.budget,
+                "release_checks": cfg.motion.release_checks,
                 **metrics.as_dict(),
                 **model.describe(),
                 "mlflow_run_id": tracker.scenario_run_id if tracker else None,

@@ -262,6 +262,7 @@ class Tracker:
             "warm_start": str(planner["warm_start"]),
             "budget": str(planner["budget"]),
             "trials": str(cfg.trials),
+            "release_checks": str(cfg.motion.release_checks).lower(),
             "vlmplan_version": vlmplan.__version__,
             "git_commit": git_commit(),
             "model_string": model_info.get("model_string", ""),

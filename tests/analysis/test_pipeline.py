@@ -63,7 +63,7 @@ def test_sweep_to_summary_report_and_notebooks(swept):
     names = {p.name for p in out.iterdir()}
     for env in ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"):
         assert {f"table_{env}.tex", f"table_{env}.md", f"table_{env}.csv"} <= names
-    assert {"fig_cl_vs_ol.png", "fig_horizon.png", "fig_warm_start.png"} <= names
+    assert {"fig_cl_vs_ol.png", "fig_horizon.png", "fig_warm_start.png", "fig_scenes.png"} <= names
     assert {"observations.json", "observations.md"} <= names
 
     records = list(trial_records(uri, "vlmplan", summary["scenario"]))

@@ -70,3 +70,18 @@ def test_holm_by_hand_and_skips_undefined():
     # sorted p: 0.01, 0.02, 0.04 -> 3*0.01, max(0.03, 2*0.02), max(0.04, 1*0.04)
     assert holm([0.04, None, 0.01, 0.02]) == pytest.approx([0.04, None, 0.03, 0.04])
     assert holm([None, None]) == [None, None]
+
+
+def test_mcnemar_exact_against_a_hand_count():
+    from analysis.stats import mcnemar_exact
+
+    # Trials 5 and 9 are invalid on one side ("."): 9 pairs. A only: trials 0-4, 6, 7 -> 7;
+    # B only: trial 10 -> 1; trial 8 fails on both. Exact two-sided binomial on the 8
+    # discordant pairs: 2 * P(X <= 1 | 8, 1/2) = 2 * (1 + 8) / 256 = 18/256 = 0.0703.
+    m = mcnemar_exact("111110110.0", "00000.00011")
+    assert (m.pairs, m.a_only, m.b_only) == (9, 7, 1)
+    assert abs(m.p_value - 18 / 256) < 1e-12 and not m.significant()
+    six = mcnemar_exact("111111", "000000")  # 2 * (1/2)^6 = 1/32
+    assert abs(six.p_value - 1 / 32) < 1e-12 and six.significant()
+    assert mcnemar_exact("1100", "1100").p_value == 1.0  # no discordant pair
+    assert mcnemar_exact("..", "11").p_value is None  # nothing paired

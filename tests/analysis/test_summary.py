@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from analysis import summary as summary_mod
+from analysis.observations import observations
 from vlmplan.metrics import scenario_metrics
 from vlmplan.records import TrialMetrics, TrialRecord
 from vlmplan.scenario import scenario_of
@@ -76,6 +77,14 @@ def test_summary_from_mlflow(make_cfg, tmp_path):
     cl_f = rows["CL-F"]
     assert (cl_f["n_valid"], cl_f["n_invalid"], cl_f["cfp_n"], cl_f["CFP"]) == (1, 2, 2, 0.5)
     assert (cl_f["GAR"], cl_f["pos"], cl_f["pos_possible"], cl_f["PCR"]) == (1.0, 1, 2, 0.5)
+    # per-trial outcomes for the paired test: "." where a trial is not counted
+    assert (cl_f["outcomes_GAR"], cl_f["outcomes_CFP"]) == ("1..", "10.")
+    assert (ol["outcomes_GAR"], ol["outcomes_CFP"]) == ("1.", "0.")
+    (cfp,) = [o for o in observations(table) if (o["question"], o["metric"]) == ("cl_vs_ol", "CFP")]
+    assert cfp["paired"] == {
+        "test": "mcnemar_exact", "scenarios": 1, "pairs": 1, "a_only": 1, "b_only": 0,
+        "a_better_significant": 0, "b_better_significant": 0,
+    }  # fmt: skip
     nothing = rows["CL-H-NWS"]
     assert pd.isna(nothing["GAR"]) and pd.isna(nothing["CFP"]) and nothing["n_valid"] == 0
 
@@ -97,11 +106,15 @@ def test_summary_from_mlflow(make_cfg, tmp_path):
 
 
 def test_scenarios_with_the_same_labels_keep_their_own_rows(make_cfg, tmp_path):
-    scenario(make_cfg("render.width=320"), record(0))
-    scenario(make_cfg("render.width=640"), record(0, goal=False, task=False))
+    for checks, goal in (("false", True), ("true", False)):
+        for planner in ("ol", "cl_full"):
+            cfg = make_cfg(f"motion.release_checks={checks}", f"planner={planner}")
+            scenario(cfg, record(0, goal=goal, task=goal))
     table = summary_mod.from_mlflow(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert len(table) == 2 and table["model"].str.startswith("oracle#").all()
-    assert table["model"].nunique() == 2 and sorted(table["GAR"]) == [0.0, 1.0]
+    assert len(table) == 4 and table["model"].str.startswith("oracle#").all()
+    assert table["model"].nunique() == 2  # one suffix per protocol, shared by its planners
+    for _, group in table.groupby("model"):
+        assert sorted(group["planner"]) == ["CL-F", "OL"] and group["GAR"].nunique() == 1
 
 
 def test_model_and_planner_labels_say_the_values():

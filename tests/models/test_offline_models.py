@@ -17,12 +17,16 @@ def _ol(task):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("release_checks", [False, True])
 @pytest.mark.parametrize("task_id", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
-def test_oracle_completes_every_initial_condition(task_id):
-    """TCR = 1.0 over all 50 conditions: the benchmark's instances are solvable, and the parser,
-    executor and metrics agree with the oracle's own simulation."""
+def test_oracle_completes_every_initial_condition(task_id, release_checks):
+    """TCR = 1.0 over all 50 conditions, with and without release checks: the benchmark's
+    instances are solvable, and the parser, executor and metrics agree with the oracle's own
+    simulation."""
     task = get_task(task_id)
-    runner = TrialRunner(task, OracleModel({"id": "oracle"}), _ol(task))
+    runner = TrialRunner(
+        task, OracleModel({"id": "oracle"}), _ol(task), release_checks=release_checks
+    )
     failed = []
     for index in range(N_INITIAL_CONDITIONS):
         record, _ = runner.run(index)

@@ -275,3 +275,42 @@ def test_late_candidates_are_not_computed_while_a_quick_one_succeeds():
     assert list(candidates) == ["A", "B", "LATE"] and calls == [1]
     assert list(candidates) == ["A", "B", "LATE"] and calls == [1]  # computed once
     assert not _Candidates([], lambda: []) and list(_Candidates([], lambda: ["x"])) == ["x"]
+
+
+@pytest.mark.parametrize("release_checks", [False, True])
+def test_release_checks_decide_whether_a_settled_object_that_moved_fails_the_place(
+    release_checks,
+):
+    """The study's semantics (off): the object rests where physics puts it and the place
+    succeeds. The stricter option (on): a release after which it slid is rejected."""
+    from vlmplan.motion.executor import Rejected
+
+    task = get_task("cube_easy")
+    scene = Scene(task)
+    ex = MotionExecutor(scene, release_checks=release_checks)
+    _reset(scene, ex)
+    obj = task.objects[0].name
+    pos = np.array(scene.object_pose(obj).pos)
+    a = scene.obj_qadr[obj]
+    scene.data.qpos[a + 2] += 0.03  # released 3 cm up: it falls and comes to rest
+    mujoco.mj_forward(scene.model, scene.data)
+    target = np.eye(4)
+    target[:3, 3] = pos + np.array([0.05, 0.0, 0.0])  # where the place meant it, 5 cm away
+    if release_checks:
+        with pytest.raises(Rejected, match="would slide 5 cm"):
+            ex._settle(obj, target, float(target[0, 3]), float(target[1, 3]))
+    else:
+        ex._settle(obj, target, float(target[0, 3]), float(target[1, 3]))
+        rest = np.array(scene.object_pose(obj).pos)
+        assert np.allclose(rest[:2], pos[:2], atol=0.005) and abs(rest[2] - pos[2]) < 0.005
+
+
+def test_a_trial_runs_with_the_configured_release_mode():
+    from vlmplan.models.oracle import OracleModel
+    from vlmplan.planning.loop import PlannerSpec, TrialRunner
+
+    task = get_task("cube_easy")
+    spec = PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
+    for checks in (False, True):
+        runner = TrialRunner(task, OracleModel({"id": "oracle"}), spec, release_checks=checks)
+        assert runner.executor.release_checks is checks

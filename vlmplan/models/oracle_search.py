@@ -122,6 +122,7 @@ class OracleSearch:
         self.scratch.data.qvel[:] = live.scene.data.qvel
         self.scratch.held = live.scene.held
         self.executor.grip = live.grip
+        self.executor.release_checks = live.release_checks  # simulate as the live run executes
         import mujoco
 
         mujoco.mj_forward(self.scratch.model, self.scratch.data)
@@ -185,16 +186,34 @@ class OracleSearch:
         """The first candidate the motion planner accepts; rejections for overlap are cheap
         (before any IK), so only the costly ones count against MAX_PLACE_TRIES."""
         costly = 0
+        scene = self.scratch
+        inside = [o for o in self.task.object_names if o != obj and scene.receptacle_of(o)]
         for x, y, theta in self._candidates(obj, rec):
             x, y, theta = round(x, 3), round(y, 3), round(theta, 3)
+            snap, grip = self.scratch.snapshot(), self.executor.grip
             outcome = self.executor.place(obj, x, y, theta)
-            if outcome.success:
+            if outcome.success and self._at_rest_in_place(obj, rec, inside):
                 return Action("place", (obj,), {"x": x, "y": y, "theta": theta})
+            if outcome.success:  # settled out of place (no release checks): try the next one
+                self.scratch.restore(snap)
+                self.executor.grip = grip
+                continue
             if outcome.motion_s > 0.002:
                 costly += 1
                 if costly >= MAX_PLACE_TRIES:
                     break
         return None
+
+    def _at_rest_in_place(self, obj: str, rec: Receptacle, inside: list[str]) -> bool:
+        """Without release checks a place succeeds wherever the object settles: the oracle
+        keeps it only if the object rests in its receptacle and every object that was in one
+        still is."""
+        if self.executor.release_checks:
+            return True  # the executor rejected any release that moved things
+        scene = self.scratch
+        return scene.receptacle_of(obj) == rec.name and all(
+            scene.receptacle_of(o) is not None for o in inside
+        )
 
     def _score(self, x: float, y: float, cx: float, cy: float) -> float:
         return _packing_score(self._strategy, x, y, cx, cy)

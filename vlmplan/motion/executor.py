@@ -158,8 +158,13 @@ class MotionExecutor:
         scene: Scene,
         kinematics: PandaKinematics | None = None,
         timer: SegmentTimer | None = None,
+        release_checks: bool = False,
     ):
         self.scene = scene
+        # False (the study's semantics): a released object settles where physics puts it and the
+        # place succeeds. True (stricter): a release after which the object tips, slides or
+        # pushes a neighbour is rejected and rolled back (``motion.release_checks``).
+        self.release_checks = release_checks
         self.kin = kinematics or kinematics_for(scene.task)
         self.timer = timer or SegmentTimer()
         self.world = CollisionWorld(scene)
@@ -626,11 +631,14 @@ class MotionExecutor:
         return plan
 
     def _settle(self, obj: str, obj_target: np.ndarray, x: float, y: float) -> None:
-        """Let the released object come to rest under physics, with the robot and the objects
-        it cannot reach (``_settling_objects``) held still."""
+        """Let the released object come to rest under physics, with the robot held still. With
+        release checks, the objects it cannot reach before a check would reject the place
+        (``_settling_objects``) are held still too; without, every object settles."""
         scene = self.scene
         m, d = scene.model, scene.data
-        active = self._settling_objects(obj)
+        active = (
+            self._settling_objects(obj) if self.release_checks else list(scene.task.object_names)
+        )
         self.world.settle_mode(active)
         before = {name: np.array(scene.object_pose(name).pos) for name in scene.task.object_names}
         tilt0 = scene.object_pose(obj).tilt
@@ -670,6 +678,8 @@ class MotionExecutor:
             )
         d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)
+        if not self.release_checks:
+            return  # where physics put it: the next state text says where that is
         after = scene.object_pose(obj)
         slid = float(np.hypot(after.pos[0] - obj_target[0, 3], after.pos[1] - obj_target[1, 3]))
         if after.tilt - tilt0 > TIP_TOL:

@@ -22,7 +22,7 @@ from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
 from vlmplan.planning import prompts
 from vlmplan.planning.pairing import FirstAnswers, answer_key
 from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
-from vlmplan.render import SceneRenderer
+from vlmplan.render import SceneRenderer, encode_png
 from vlmplan.scenario import Scenario
 from vlmplan.tasks.rules import PlaceEvent
 from vlmplan.tasks.sampling import initial_condition
@@ -92,14 +92,19 @@ class TrialRunner:
         video_fps: float = 0.0,
         scenario: Scenario | None = None,
         first_answers: FirstAnswers | None = None,
+        release_checks: bool = False,
+        scene_views: bool = False,
     ) -> None:
         self.task = task
         self.scenario = scenario
         self.first_answers = first_answers  # None: every trial asks its first query itself
+        # True: keep the front view at the start (where no query image shows it) and at the end
+        # (``initial_front.png``, ``final_front.png``), for the report's scene figure.
+        self.scene_views = scene_views
         self.model = model
         self.planner = planner
         self.scene = Scene(task)
-        self.executor = MotionExecutor(self.scene)
+        self.executor = MotionExecutor(self.scene, release_checks=release_checks)
         self.max_plan_actions = max_plan_actions
         self.video_fps = video_fps
         self.executor.film_fps = video_fps
@@ -131,6 +136,9 @@ class TrialRunner:
         outcomes: list[tuple[bool, str]] = []
         last_plan: list[Action] = []
         last_outcomes: list[tuple[bool, str]] = []
+        # The start, rendered at the end with the last view: a text-only model's trial then makes
+        # its renderer after its model waits, not before its first query.
+        start_qpos = scene.data.qpos.copy() if self.scene_views else None
         try:
             plan = self._ask(trace, index, prompts.OPEN_LOOP, [], [])
             while True:
@@ -207,6 +215,11 @@ class TrialRunner:
         if invalid_reason:
             end_reason = "invalid"
 
+        if start_qpos is not None:
+            try:
+                self._keep_scene_views(trace, start_qpos)
+            except Exception as err:  # a scene the renderer cannot draw: the record goes on
+                trace.notes.append(f"scene views not rendered: {type(err).__name__}: {err}")
         goal = self._goal_achieved()
         names = task.object_names
         executed_flags = violation_flags(task.rules, trace.events, names)
@@ -246,6 +259,23 @@ class TrialRunner:
         if trace.frames:
             trace.images["motion.gif"] = _gif(trace.frames, self.video_fps)
         return record, trace.images
+
+    def _keep_scene_views(self, trace: _Trace, start_qpos) -> None:
+        """``final_front.png`` and, where no query image shows the start (a model that takes
+        none), ``initial_front.png``: the report's scene figure."""
+        t0 = time.perf_counter()
+        scene = self.scene
+        if not self.model.takes_images:
+            final = scene.data.qpos.copy()
+            scene.data.qpos[:] = start_qpos
+            self._mj_forward()
+            trace.images["initial_front.png"] = encode_png(
+                self.renderer.render(scene.data, "front")
+            )
+            scene.data.qpos[:] = final
+            self._mj_forward()
+        trace.images["final_front.png"] = encode_png(self.renderer.render(scene.data, "front"))
+        trace.render_s += time.perf_counter() - t0
 
     def _film(self, trace: _Trace) -> None:
         """Render the front view of the last action's frames (for ``record.video``)."""
