@@ -43,7 +43,7 @@ def scene_frames(summary: pd.DataFrame, tracking_uri: str, experiment: str) -> l
     with tempfile.TemporaryDirectory() as tmp:
         for env in envs:
             for _, row in summary[summary["env"] == env].iterrows():
-                if not isinstance(row["scenario"], str):
+                if not isinstance(row["scenario"], str) or not row["scenario"]:
                     continue
                 runs = search_all_runs(
                     client,

@@ -193,16 +193,22 @@ def read(path: str | Path) -> pd.DataFrame:
     """A summary CSV: ours, or an external one with at least ``REQUIRED`` columns."""
     try:
         summary = pd.read_csv(
-            path, dtype={"env": str, "model": str, "planner": str, **dict.fromkeys(OUTCOMES, str)}
+            path,
+            dtype={"env": str, "model": str, "planner": str, **dict.fromkeys(OUTCOMES, str)},
+            keep_default_na=False,
+            na_values={
+                c: [""] for c in (*RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS, *PAIRING)
+            },
         )
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as err:
         raise SummaryError(f"cannot read the summary {path}: {err}") from err
     missing = [c for c in REQUIRED if c not in summary.columns]
     if missing:
         raise SummaryError(f"{path}: missing columns {missing}; a summary needs {list(REQUIRED)}")
+    _check(summary, path)
     for column in (*RATES, "n_valid", "n_invalid", "cfp_n", *COUNTS, *PAIRING):
         if column in summary.columns:
-            summary[column] = pd.to_numeric(summary[column], errors="coerce")
+            summary[column] = pd.to_numeric(summary[column])
     # An external summary may leave out the invalid trials (then none) and CFP's denominator
     # (then every trial: the study divides CFP by all of them).
     if "n_invalid" not in summary.columns:
@@ -211,16 +217,55 @@ def read(path: str | Path) -> pd.DataFrame:
     if "cfp_n" not in summary.columns:
         summary["cfp_n"] = summary["n_valid"] + summary["n_invalid"]
     summary["cfp_n"] = summary["cfp_n"].fillna(summary["n_valid"] + summary["n_invalid"])
-    bad = summary[(summary[list(RATES)] < 0).any(axis=1) | (summary[list(RATES)] > 1).any(axis=1)]
-    if len(bad):
-        raise SummaryError(f"{path}: rates outside [0, 1] in rows {list(bad.index)}")
-    if summary["n_valid"].isna().any() or (summary["n_valid"] < 0).any():
-        raise SummaryError(f"{path}: n_valid must be a count in every row")
     duplicated = summary.duplicated(["env", "model", "planner"])
     if duplicated.any():
         rows = summary.loc[duplicated, ["env", "model", "planner"]].values.tolist()
         raise SummaryError(f"{path}: more than one row for {rows}")
     return summary
+
+
+def _check(summary: pd.DataFrame, path: str | Path) -> None:
+    """Every value a summary from elsewhere may get wrong, named by row (the CSV's line) and
+    column: one line, never a traceback, never a silent gap."""
+
+    def fail(i: int, column: str, value: Any, expected: str) -> None:
+        raise SummaryError(f"{path}, line {i + 2}, column {column}: {value!r} is not {expected}")
+
+    for i, row in summary.iterrows():
+        assert isinstance(i, int)
+        for column in ("env", "model", "planner"):
+            if not isinstance(row[column], str) or not row[column].strip():
+                fail(i, column, row[column], "a non-empty name")
+        for column in RATES:
+            value = row[column]
+            if _blank(value):
+                continue
+            number = _number(value)
+            if number is None or not 0.0 <= number <= 1.0:
+                fail(i, column, value, "a rate in [0, 1] (or empty where undefined)")
+        for column in ("n_valid", "n_invalid", "cfp_n", *COUNTS, *PAIRING):
+            if column not in summary.columns or (_blank(row[column]) and column != "n_valid"):
+                continue
+            number = _number(row[column])
+            if number is None or number < 0 or number != int(number):
+                fail(i, column, row[column], "a count (a whole number, 0 or more)")
+        for num, den in (("pos", "pos_possible"), ("neg", "neg_possible")):
+            if num in summary.columns and den in summary.columns:
+                a, b = _number(row[num]), _number(row[den])
+                if a is not None and b is not None and a > b:
+                    fail(i, num, row[num], f"at most {den} ({row[den]!r})")
+
+
+def _blank(value: Any) -> bool:
+    return value is None or (isinstance(value, float) and math.isnan(value)) or value == ""
+
+
+def _number(value: Any) -> float | None:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if math.isfinite(number) else None
 
 
 def write(summary: pd.DataFrame, path: str | Path) -> None:

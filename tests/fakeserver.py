@@ -36,9 +36,17 @@ class Truncated(bytes):
     """A payload cut short: the headers promise all of it, half is sent, the connection closes."""
 
 
+class Trickle(bytes):
+    """A payload sent a few bytes at a time (``rate`` bytes per second), for at most ``limit``
+    seconds: a server that is alive but far too slow."""
+
+    rate = 4.0
+    limit = 60.0
+
+
 class FakeServer:
-    """``respond(body, n[, headers])`` returns (status, payload dict, raw bytes or :class:`Truncated`
-    [, delay seconds])."""
+    """``respond(body, n[, headers])`` returns (status, payload dict, raw bytes, :class:`Truncated`
+    or :class:`Trickle` [, delay seconds [, extra response headers]])."""
 
     def __init__(self, respond: Callable[..., tuple], keep_requests: bool = True) -> None:
         self.respond = respond
@@ -72,13 +80,24 @@ class FakeServer:
                     status, payload, *rest = server.respond(body, n)
                 if rest and rest[0]:
                     time.sleep(rest[0])
+                extra = rest[1] if len(rest) > 1 else {}
                 data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
                 try:
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
+                    for name, value in extra.items():
+                        self.send_header(name, value)
                     self.end_headers()
-                    if isinstance(payload, Truncated):
+                    if isinstance(payload, Trickle):
+                        end = time.monotonic() + payload.limit
+                        for i in range(len(data)):
+                            if time.monotonic() > end:
+                                break
+                            self.wfile.write(data[i : i + 1])
+                            self.wfile.flush()
+                            time.sleep(1.0 / payload.rate)
+                    elif isinstance(payload, Truncated):
                         self.wfile.write(data[: len(data) // 2])
                         self.wfile.flush()
                         self.close_connection = True

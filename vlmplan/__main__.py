@@ -37,11 +37,16 @@ def main(cfg: DictConfig) -> None:
         log.error("bad configuration: %s", err)
         sys.exit(2)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    from vlmplan.tracking import TrackingError
+
     try:
         result = run_scenario(cfg, out_dir, model)
     except ModelFatalError as err:  # no retry can fix it: stop the sweep, not only the job
         log.error("stopped: %s", err)
         sys.exit(3)
+    except TrackingError as err:
+        log.error("stopped: %s", err)
+        sys.exit(4)
     name = scenario_of(cfg).label
     print(f"{name}: {format_metrics(result.metrics)}")
     if result.records:

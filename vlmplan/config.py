@@ -29,7 +29,11 @@ class ModelConfig:
     api_key_env: str | None = None  # environment variable that holds the key
     timeout: float = 120.0  # seconds per request
     num_retries: int = 4
-    backoff_base_s: float = 1.0  # the first retry's wait; doubled for each further one
+    backoff_base_s: float = 1.0  # the first retry's wait; doubled (and jittered) for each further
+    retry_budget_s: float = 300.0  # no retry starts past this many seconds of one request's retries
+    retry_after_max_s: float = 120.0  # the longest Retry-After honoured
+    trial_timeout: float = 1800.0  # seconds one trial may take; its next request fails past it
+    price_per_mtok: list[float] | None = None  # [input, output] USD per million tokens
     temperature: float = 0.0
     max_tokens: int = 4096  # the reply's limit; a thinking model's thinking counts against it
     thinking_budget: int | None = None  # a thinking model's thinking tokens (litellm `thinking`)
@@ -147,6 +151,9 @@ def validate(cfg: DictConfig) -> None:
         )
     if not cfg.model.timeout > 0:
         raise ConfigError(f"model.timeout={cfg.model.timeout} must be a positive number of seconds")
+    for key in ("trial_timeout", "retry_budget_s", "retry_after_max_s"):
+        if not cfg.model[key] > 0:
+            raise ConfigError(f"model.{key}={cfg.model[key]} must be a positive number of seconds")
     if cfg.model.num_retries < 0:
         raise ConfigError(f"model.num_retries={cfg.model.num_retries} must be 0 or more")
     if cfg.max_plan_actions < 1:

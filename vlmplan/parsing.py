@@ -29,7 +29,7 @@ class Action:
     params: dict[str, float] = field(default_factory=dict, hash=False)
 
     def __str__(self) -> str:
-        objs = ", ".join(f"'{o}'" for o in self.objects)
+        objs = ", ".join(_quote(o) for o in self.objects)
         params = ", ".join(f"'{k}': {_num(v)}" for k, v in self.params.items())
         return f"{self.name}([{objs}], {{{params}}})"
 
@@ -44,6 +44,12 @@ class Action:
 
 def _num(v: float) -> str:
     return repr(float(v))
+
+
+def _quote(name: str) -> str:
+    """A name in the quotes that let it parse back: single, or double where it holds a single
+    quote (the parser reads no escapes, so a name with both never comes out of it)."""
+    return f'"{name}"' if "'" in name else f"'{name}'"
 
 
 _NAME = r"[A-Za-z_][A-Za-z0-9_]{0,63}"  # bounded: names are echoed in feedback
@@ -112,13 +118,16 @@ def _plan_strings_from_json(text: str) -> list[str] | None:
         except (ValueError, RecursionError):
             obj = None
         if isinstance(obj, dict):
+            keyed = False  # a "Full Plan" key whose value is not a plan ("see below")
             for key, value in obj.items():
                 if isinstance(key, str) and re.fullmatch(
                     r"full[ _]?plan", key.strip(), re.IGNORECASE
                 ):
                     if isinstance(value, list) and all(isinstance(v, str) for v in value):
-                        return value
-                    raise PlanParseError('"Full Plan" is not a list of action strings')
+                        return value  # the first such key whose value is a plan wins
+                    keyed = True
+            if keyed:
+                raise PlanParseError('"Full Plan" is not a list of action strings')
         start = text.find("{", start + 1)
     return None
 

@@ -50,8 +50,14 @@ def prepare_model(cfg: DictConfig) -> PlannerModel:
     if cfg.get("env_file"):
         from vlmplan.credentials import load_env_file
 
-        names = load_env_file(cfg.env_file)
+        names, ignored = load_env_file(cfg.env_file)
         log.info("env_file: set %s", ", ".join(names) or "nothing new")
+        if ignored:
+            log.warning(
+                "env_file: ignored %s (only keys are read from it: names with API_KEY, _KEY, "
+                "TOKEN, SECRET, PASSWORD or CREDENTIAL, and none that changes how the process runs)",
+                ", ".join(ignored),
+            )
     model = build_model(cfg.model, cfg.cache.dir if cfg.cache.enabled else None)
     model.check_ready()
     return model
@@ -68,7 +74,7 @@ def run_scenario(
     scenario = scenario_of(cfg)
     if not cfg.tracking.enabled:
         return _run_trials(cfg, out_dir, task, model, spec, scenario, None, on_trial)
-    from vlmplan.tracking import Tracker
+    from vlmplan.tracking import Tracker, TrackingError
 
     tracker = Tracker(
         cfg,
@@ -77,7 +83,17 @@ def run_scenario(
         {"horizon": spec.horizon, "warm_start": spec.warm_start, "budget": spec.budget},
     )
     with tracker.lock():
-        return _run_trials(cfg, out_dir, task, model, spec, scenario, tracker, on_trial)
+        try:
+            return _run_trials(cfg, out_dir, task, model, spec, scenario, tracker, on_trial)
+        except TrackingError:
+            raise
+        except Exception as err:
+            if _from_store(err):
+                raise TrackingError(
+                    f"the MLflow store at {tracker.uri} failed: {type(err).__name__}: "
+                    f"{str(err)[:300]}; the trials run so far are in {out_dir / 'trials'}"
+                ) from err
+            raise
 
 
 def _run_trials(
@@ -134,6 +150,7 @@ def _run_trials(
                 scenario=scenario,
                 first_answers=first_answers,
                 release_checks=cfg.motion.release_checks,
+                trial_timeout=cfg.model.trial_timeout,
                 scene_views=cfg.record.images
                 and (
                     model.takes_images
@@ -234,6 +251,20 @@ def _run_trials(
         tracker.uri if tracker else None,
         tracker.scenario_run_id if tracker else None,
     )
+
+
+def _from_store(err: BaseException) -> bool:
+    """Whether an error came out of MLflow or its connection (not a trial: trials catch their
+    own)."""
+    import requests
+    from mlflow.exceptions import MlflowException
+
+    seen: BaseException | None = err
+    for _ in range(8):
+        if isinstance(seen, (MlflowException, requests.exceptions.RequestException)):
+            return True
+        seen = seen.__cause__ or seen.__context__ if seen is not None else None
+    return False
 
 
 class _progress:

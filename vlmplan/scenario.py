@@ -30,6 +30,7 @@ MODEL_NOT_MEASURED = (
     "backoff_base_s",
     "retry_budget_s",
     "retry_after_max_s",
+    "price_per_mtok",
     "api_key_env",
     "tracking_uri",
     "expect_env",

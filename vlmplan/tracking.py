@@ -144,33 +144,81 @@ def scenario_lock(uri: str, experiment: str, key: str, label: str) -> Iterator[N
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+class TrackingError(RuntimeError):
+    """The MLflow store cannot be used (it does not answer, or it went away): the job stops,
+    naming the store; the trial records already written stay on disk."""
+
+
+# MLflow's own HTTP retries, bounded (its defaults retry for minutes); the user's values win.
+_HTTP_DEFAULTS = {
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "60",
+}
+_TRANSIENT_CODES = ("TEMPORARILY_UNAVAILABLE", "RESOURCE_EXHAUSTED", "REQUEST_LIMIT_EXCEEDED")
+
+
+def _transient(err: BaseException) -> bool:
+    """Known-transient failures only: a locked or busy SQLite store, a server that says it is
+    unavailable or rate-limits, a dropped connection or a time-out of a server mid-sweep."""
+    import sqlite3
+
+    import requests
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    seen: BaseException | None = err
+    for _ in range(8):  # the exception and what caused it
+        if seen is None:
+            return False
+        text = str(seen).lower()
+        if isinstance(seen, (sqlalchemy.exc.OperationalError, sqlite3.OperationalError)):
+            return "locked" in text or "busy" in text
+        if isinstance(seen, MlflowException) and (
+            seen.error_code in _TRANSIENT_CODES or "database is locked" in text
+        ):
+            return True
+        if isinstance(seen, (requests.exceptions.ConnectionError, requests.exceptions.Timeout)):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def _retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
-    """Retry an MLflow call on a locked SQLite store or a busy server."""
+    """Retry an MLflow call on a known-transient failure, with jittered back-off (at most
+    about 25 s of waiting in all); anything else, or the last failure, raises at once."""
     for attempt in range(attempts):
         try:
             return fn()
         except Exception as err:
-            text = str(err).lower()
-            transient = any(
-                s in text
-                for s in (
-                    "database is locked",
-                    "locked",
-                    "busy",
-                    "timed out",
-                    "connection",
-                    "temporarily",
-                    "503",
-                    "502",
-                    "429",
-                )
-            )
-            if not transient or attempt == attempts - 1:
+            if not _transient(err) or attempt == attempts - 1:
                 raise
             delay = min(5.0, 0.05 * 2**attempt) * (0.5 + random.random())
             log.debug("%s: %s; retrying in %.2f s", what, err, delay)
             time.sleep(delay)
     raise AssertionError("unreachable")
+
+
+def check_store(uri: str, timeout_s: float = 5.0) -> None:
+    """Before the first trial: a tracking server must answer within seconds, else
+    :class:`TrackingError` naming it (a SQLite file is checked by opening it)."""
+    for name, value in _HTTP_DEFAULTS.items():
+        os.environ.setdefault(name, value)
+    if not uri.startswith(("http://", "https://")):
+        return
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s).close()
+    except urllib.error.HTTPError:
+        return  # it answered
+    except (urllib.error.URLError, OSError) as err:
+        reason = getattr(err, "reason", err)
+        raise TrackingError(
+            f"the MLflow tracking server at {uri} does not answer ({reason}); start it, or point "
+            "tracking.uri (or MLFLOW_TRACKING_URI) at a store that exists"
+        ) from None
 
 
 @contextlib.contextmanager
@@ -236,6 +284,7 @@ class Tracker:
         from mlflow.tracking import MlflowClient
 
         self.uri = tracking_uri(cfg)
+        check_store(self.uri)
         self.cfg = cfg
         self.scenario = scenario
         self.experiment = cfg.tracking.experiment

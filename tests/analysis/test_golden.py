@@ -171,5 +171,7 @@ def test_cli_observations_json_and_bad_summaries(tmp_path):
     )  # fmt: skip
     assert run.returncode == 2 and "missing columns" in run.stderr
     bad.write_text(SUMMARY.read_text().replace(",0.9,0.8,0.82,", ",1.9,0.8,0.82,", 1))
-    with pytest.raises(summary_mod.SummaryError, match="outside"):
+    with pytest.raises(
+        summary_mod.SummaryError, match="line 3, column GAR: 1.9 is not a rate in \\[0, 1\\]"
+    ):
         summary_mod.read(bad)

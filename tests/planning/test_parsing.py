@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 
 import pytest
 from hypothesis import given, settings
@@ -105,3 +106,29 @@ def test_any_string_gives_actions_or_plan_parse_error(text):
 def test_bracket_soup(parts):
     with contextlib.suppress(PlanParseError):
         parse_plan("".join(parts))
+
+
+tricky_names = st.text(alphabet="ab'\"\\ _-.", min_size=1, max_size=12)
+
+
+@given(st.lists(tricky_names, min_size=1, max_size=3), st.sampled_from(["'", '"']))
+@settings(max_examples=500, deadline=None)
+def test_every_parsed_action_renders_to_text_that_parses_back_to_itself(objects, quote):
+    """Names with quotes and backslashes: whatever the parser accepts, its canonical form
+    (the one stored in records and sent back in the warm-start prompt) parses to the same."""
+    text = "pick([" + ", ".join(quote + o + quote for o in objects) + "], {})"
+    try:
+        (action,) = parse_plan(json.dumps({"Full Plan": [text]}))
+    except PlanParseError:
+        return
+    assert parse_plan(json.dumps({"Full Plan": [str(action)]})) == [action]
+
+
+def test_a_name_with_a_quote_round_trips_and_the_first_plan_valued_key_wins():
+    (action,) = parse_plan('{"Full Plan": ["pick([\\"it\'s\\"], {})"]}')
+    assert action.objects == ("it's",) and str(action) == 'pick(["it\'s"], {})'
+    assert parse_plan(json.dumps({"Full Plan": [str(action)]})) == [action]
+    text = json.dumps({"full_plan": "see below", "Full Plan": ["pick(['red_box'], {})"]})
+    assert parse_plan(text) == [Action("pick", ("red_box",), {})]
+    with pytest.raises(PlanParseError, match="not a list of action strings"):
+        parse_plan(json.dumps({"Full Plan": "see below"}))

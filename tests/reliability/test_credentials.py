@@ -23,7 +23,7 @@ def test_env_file_sets_what_the_environment_lacks(tmp_path, monkeypatch):
     monkeypatch.setenv("VLMPLAN_T_TOKEN", "from-the-environment")
     env = tmp_path / ".env"
     env.write_text(f"# keys\nexport VLMPLAN_T_API_KEY='{KEY}'\n\nVLMPLAN_T_TOKEN=from-the-file\n")
-    assert load_env_file(env) == ["VLMPLAN_T_API_KEY"]
+    assert load_env_file(env) == (["VLMPLAN_T_API_KEY"], [])
     import os
 
     assert os.environ["VLMPLAN_T_API_KEY"] == KEY
@@ -44,10 +44,10 @@ def test_bad_env_files_name_the_line_never_the_value(tmp_path):
 def test_redaction_of_credential_like_variables(monkeypatch):
     monkeypatch.setenv("SOME_PROVIDER_API_KEY", KEY)
     monkeypatch.setenv("SHORT_TOKEN", "abc")  # too short to be a credential: left alone
-    monkeypatch.setenv("VLMPLAN_T_NUMBERS", "0123456789abcdef0123")  # not a key by name
+    monkeypatch.setenv("VLMPLAN_T_NUMBERS", "zyxwvutsrqponmlk")  # not a key by name
     assert KEY in secret_values() and "abc" not in secret_values()
     assert redact(f"Bearer {KEY} abc") == f"Bearer {REDACTED} abc"
-    assert redact("0123456789abcdef0123") == "0123456789abcdef0123"
+    assert redact("zyxwvutsrqponmlk") == "zyxwvutsrqponmlk"
 
 
 def test_log_records_are_redacted_on_the_handler(monkeypatch):

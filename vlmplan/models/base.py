@@ -44,6 +44,7 @@ class PlanningContext:
 class Query:
     messages: list[dict[str, Any]]
     context: PlanningContext
+    deadline: float | None = None  # time.monotonic() by which the trial must end
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,17 @@ failure no retry can fix (a refused key, an unknown model, a rejected request) r
 
 from __future__ import annotations
 
+import datetime
+import email.utils
 import logging
+import math
 import os
+import random
 import threading
 import time
 from typing import Any
 
-from vlmplan.credentials import redact
+from vlmplan.credentials import redact, register_secret
 from vlmplan.models.base import (
     ModelConfigError,
     ModelFatalError,
@@ -30,6 +34,8 @@ log = logging.getLogger(__name__)
 _import_lock = threading.Lock()
 BACKOFF_BASE_S = 1.0
 BACKOFF_MAX_S = 30.0
+MAX_TOKENS = 10_000_000  # more tokens in one request is not a count, it is a fault
+MAX_COST_USD = 100.0  # likewise for the price of one request
 
 
 def import_litellm():
@@ -53,6 +59,8 @@ class LiteLLMModel:
             raise ModelConfigError(f"model={self.id} needs model.name=<litellm model string>")
         self.api_base = options.get("api_base")
         self.api_key_env = options.get("api_key_env")
+        if self.api_key_env:  # its value is a key whatever the variable's name: never written
+            register_secret(os.environ.get(self.api_key_env))
         self.timeout = float(options.get("timeout", 120.0))
         self.num_retries = int(options.get("num_retries", 4))
         self.temperature = float(options.get("temperature", 0.0))
@@ -62,6 +70,12 @@ class LiteLLMModel:
         self.takes_images = bool(options.get("images", True))
         self.cache = ResponseCache(cache_dir) if cache_dir and self.temperature == 0.0 else None
         self.backoff_base_s = float(options.get("backoff_base_s", BACKOFF_BASE_S))
+        self.retry_budget_s = float(options.get("retry_budget_s", 300.0))
+        self.retry_after_max_s = float(options.get("retry_after_max_s", 120.0))
+        prices = options.get("price_per_mtok")
+        self.price_per_mtok: tuple[float, float] | None = (
+            (float(prices[0]), float(prices[1])) if prices else None
+        )
 
     def check_ready(self) -> None:
         if self.api_key_env and not os.environ.get(self.api_key_env) and not self.api_base:
@@ -102,7 +116,7 @@ class LiteLLMModel:
                     {"cached_cost_usd": hit.get("cost_usd", 0.0)},
                     finish_reason=hit.get("finish_reason"),
                 )
-        reply = self._call(request)
+        reply = self._call(request, query.deadline)
         if self.cache is not None and key is not None and reply.text:  # never an empty reply
             self.cache.put(
                 key,
@@ -140,12 +154,15 @@ class LiteLLMModel:
             fix = "check the model.* settings (model.name, model.max_tokens, model.images)"
         return ModelFatalError(f"{self.id}: {cause} ({what}); {fix}")
 
-    def _call(self, request: dict[str, Any]) -> Reply:
+    def _call(self, request: dict[str, Any], deadline: float | None = None) -> Reply:
+        """Send with retries. ``deadline`` (``time.monotonic()``) is the trial's ceiling: no
+        attempt and no wait runs past it."""
         litellm = import_litellm()
         retryable: tuple[type[BaseException], ...] = (
             *_retryable_errors(litellm),
             MalformedResponse,
             EmptyCompletion,
+            RequestDeadline,
         )
         kwargs: dict[str, Any] = dict(request, timeout=self.timeout, num_retries=0)
         if self.api_base:
@@ -156,27 +173,33 @@ class LiteLLMModel:
             kwargs.setdefault("api_key", "none")  # a local server that checks no key
         last: BaseException | None = None
         start = time.perf_counter()
+        began = time.monotonic()
         fatal = _fatal_errors(litellm)
         for attempt in range(self.num_retries + 1):
+            limit = self.timeout
+            if deadline is not None:
+                limit = min(limit, deadline - time.monotonic())
+                if limit <= 0:
+                    raise ModelServiceError(
+                        f"{self.id}: the trial's time limit (model.trial_timeout) was reached"
+                        + (f" after: {_describe(last)}" if last else "")
+                    )
             try:
-                response = litellm.completion(**kwargs)
+                response = _completion_within(litellm, kwargs, limit)
                 text, finish_reason = _content(response)
                 text = redact(text)  # a key echoed by a server is never stored
-                usage = getattr(response, "usage", None)
-                completion_tokens = int(getattr(usage, "completion_tokens", 0) or 0)
-                if not text.strip() and completion_tokens <= 0:
+                usage, notes = _usage(getattr(response, "usage", None))
+                if not text.strip() and usage[1] <= 0:
                     raise EmptyCompletion(f"empty completion from {self.endpoint}")
-                try:
-                    cost = float(litellm.completion_cost(completion_response=response) or 0.0)
-                except Exception:
-                    cost = 0.0
+                cost, cost_note = self._cost(litellm, response, usage)
                 return Reply(
                     text,
-                    int(getattr(usage, "prompt_tokens", 0) or 0),
-                    completion_tokens,
+                    usage[0],
+                    usage[1],
                     cost,
                     False,
                     time.perf_counter() - start,
+                    {"notes": [*notes, *cost_note]} if notes or cost_note else {},
                     finish_reason=finish_reason,
                 )
             except fatal as err:
@@ -185,24 +208,137 @@ class LiteLLMModel:
                 raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
             except retryable as err:
                 last = err
-                if attempt < self.num_retries:
-                    delay = min(BACKOFF_MAX_S, self.backoff_base_s * 2**attempt)
+                if attempt >= self.num_retries:
+                    break
+                delay = self._delay(err, attempt)
+                spent = time.monotonic() - began
+                if spent + delay > self.retry_budget_s:
                     log.warning(
-                        "%s: %s; retry %d/%d in %.1f s",
+                        "%s: %s; the next retry (in %.1f s) would pass model.retry_budget_s=%g",
                         self.id,
                         _describe(err),
-                        attempt + 1,
-                        self.num_retries,
                         delay,
+                        self.retry_budget_s,
                     )
-                    time.sleep(delay)
-            except Exception as err:  # not worth retrying: authentication, a bad request, ...
+                    break
+                if deadline is not None and time.monotonic() + delay >= deadline:
+                    raise ModelServiceError(
+                        f"{self.id}: the trial's time limit (model.trial_timeout) comes before "
+                        f"the next retry, after: {_describe(err)}"
+                    ) from err
+                log.warning(
+                    "%s: %s; retry %d/%d in %.1f s",
+                    self.id,
+                    _describe(err),
+                    attempt + 1,
+                    self.num_retries,
+                    delay,
+                )
+                time.sleep(delay)
+            except Exception as err:  # not worth retrying, and not the configuration's fault
                 raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
         assert last is not None
-        reason = str(last) if isinstance(last, EmptyCompletion) else _describe(last)
+        reason = (
+            str(last) if isinstance(last, (EmptyCompletion, RequestDeadline)) else _describe(last)
+        )
         raise ModelServiceError(
-            f"{self.id}: gave up after {self.num_retries + 1} attempts: {reason}"
+            f"{self.id}: gave up after {attempt + 1} attempts: {reason}"
         ) from last
+
+    def _delay(self, err: BaseException, attempt: int) -> float:
+        """The server's ``Retry-After`` (seconds or an HTTP date), capped by
+        ``model.retry_after_max_s``; else jittered exponential back-off."""
+        after = _retry_after(err)
+        if after is not None:
+            return min(after, self.retry_after_max_s)
+        return min(BACKOFF_MAX_S, self.backoff_base_s * 2**attempt) * random.uniform(0.5, 1.5)
+
+    def _cost(self, litellm, response: Any, usage: tuple[int, int]) -> tuple[float, list[str]]:
+        """The request's price: from the config's prices, else from litellm's table but only at
+        the provider's own endpoint (a local server reached as ``openai/<name>`` is not
+        OpenAI). Unknown is 0, with a note where a number was refused."""
+        if self.price_per_mtok is not None:
+            price_in, price_out = self.price_per_mtok
+            return (usage[0] * price_in + usage[1] * price_out) / 1e6, []
+        if self.api_base:
+            return 0.0, []
+        try:
+            cost = float(litellm.completion_cost(completion_response=response) or 0.0)
+        except Exception:
+            return 0.0, []
+        if not (0.0 <= cost <= MAX_COST_USD):
+            return 0.0, [f"cost {cost!r} USD refused as absurd (recorded as 0, unknown)"]
+        return cost, []
+
+
+def _completion_within(litellm, kwargs: dict[str, Any], seconds: float) -> Any:
+    """``litellm.completion`` that returns within ``seconds`` in all (its own ``timeout`` bounds
+    each wait for a byte, not the whole reply): a slower reply raises :class:`RequestDeadline`
+    and its thread is left to end on its own."""
+    box: dict[str, Any] = {}
+
+    def call() -> None:
+        try:
+            box["reply"] = litellm.completion(**kwargs)
+        except BaseException as err:  # handed to the caller
+            box["error"] = err
+
+    thread = threading.Thread(target=call, name="model-request", daemon=True)
+    thread.start()
+    thread.join(max(0.0, seconds))
+    if thread.is_alive():
+        raise RequestDeadline(f"Timeout: no complete reply within {seconds:.1f} s (model.timeout)")
+    if "error" in box:
+        raise box["error"]
+    return box["reply"]
+
+
+def _usage(usage: Any) -> tuple[tuple[int, int], list[str]]:
+    """(prompt, completion) tokens as the server reports them; a count that is not a whole
+    number from 0 to MAX_TOKENS is recorded as 0 (unknown), with a note."""
+    counts, notes = [], []
+    for field in ("prompt_tokens", "completion_tokens"):
+        value = getattr(usage, field, None)
+        if value is None:
+            counts.append(0)
+            continue
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = math.nan
+        if not (math.isfinite(number) and number == int(number) and 0 <= number <= MAX_TOKENS):
+            notes.append(f"{field} {value!r} refused as absurd (recorded as 0, unknown)")
+            counts.append(0)
+        else:
+            counts.append(int(number))
+    return (counts[0], counts[1]), notes
+
+
+def _retry_after(err: BaseException) -> float | None:
+    """Seconds from a ``Retry-After`` header (delta-seconds or an HTTP date), if any."""
+    headers = getattr(err, "litellm_response_headers", None) or getattr(
+        getattr(err, "response", None), "headers", None
+    )
+    if not headers:
+        return None
+    value = headers.get("retry-after") or headers.get("Retry-After")
+    if value is None:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(str(value))
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=datetime.timezone.utc)
+    return max(0.0, (when - datetime.datetime.now(datetime.timezone.utc)).total_seconds())
+
+
+class RequestDeadline(Exception):
+    """No complete reply within ``model.timeout`` (retried like a time-out)."""
 
 
 class MalformedResponse(Exception):

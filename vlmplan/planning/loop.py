@@ -94,6 +94,7 @@ class TrialRunner:
         first_answers: FirstAnswers | None = None,
         release_checks: bool = False,
         scene_views: bool = False,
+        trial_timeout: float | None = None,
     ) -> None:
         self.task = task
         self.scenario = scenario
@@ -101,6 +102,8 @@ class TrialRunner:
         # True: keep the front view at the start (where no query image shows it) and at the end
         # (``initial_front.png``, ``final_front.png``), for the report's scene figure.
         self.scene_views = scene_views
+        self.trial_timeout = trial_timeout  # seconds; every query of a trial must end by then
+        self._deadline: float | None = None
         self.model = model
         self.planner = planner
         self.scene = Scene(task)
@@ -126,6 +129,7 @@ class TrialRunner:
     def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:
         """One trial on initial condition ``index``: the record and the PNGs that were sent."""
         start = time.perf_counter()
+        self._deadline = time.monotonic() + self.trial_timeout if self.trial_timeout else None
         task, scene, planner = self.task, self.scene, self.planner
         scene.reset(initial_condition(task, index).as_dict())
         self.executor.reset()
@@ -344,7 +348,7 @@ class TrialRunner:
             index,
             kind,
         )
-        query = Query(prompts.messages(prompt, views), context)
+        query = Query(prompts.messages(prompt, views), context, self._deadline)
         reused_from = None
         if index == 0 and self.first_answers is not None and self.scenario is not None:
             # Every planner's first plan is the one answer to the open-loop prompt (protocol).
@@ -357,6 +361,7 @@ class TrialRunner:
         else:
             reply = self.model.complete(query)
         trace.model_s += reply.latency_s
+        trace.notes.extend(f"query {index}: {note}" for note in reply.extra.get("notes", ()))
         if reply.finish_reason not in (None, "length", *ANSWERED):
             trace.notes.append(f"query {index}: finish_reason {reply.finish_reason!r}")
         image_names: tuple[str, ...] = ()
