@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 PYTEST_ARGS ?=
 
-.PHONY: help install sysdeps demo report test test-fast lint bench local ray clean
+.PHONY: help install sysdeps demo report test test-fast lint bench local ray clean docs-images
 
 help:
 	@echo "make demo | report | test | test-fast | lint | bench | local | ray | clean"
@@ -36,14 +36,14 @@ demo: install
 	$(PY) -m vlmplan -m 'env=glob(*)' planner=$(PLANNERS) model=noisy_oracle trials=2
 	@$(MAKE) --no-print-directory report
 	@echo
-	@echo "Compare the runs in the MLflow UI:  $(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlflow.db"
-	@echo "then open http://127.0.0.1:5000 (experiment 'vlmplan')."
+	@echo "Three things to open:"
+	@$(PY) -m analysis guide --report $(REPORT)
 
 # The summary of the default store (./mlflow.db, or MLFLOW_TRACKING_URI) and its report.
 report: install
 	$(PY) -m analysis summary --out $(REPORT)/summary.csv
 	$(PY) -m analysis report --summary $(REPORT)/summary.csv --out $(REPORT)
-	@echo "tables, figures and observations: $(REPORT)/ (observations.md to start)"
+	@echo "the report: $(REPORT)/index.html (tables, figures and observations on one page)"
 
 test: install
 	$(PY) -m pytest $(PYTEST_ARGS)
@@ -68,6 +68,16 @@ local: install
 ray: install
 	$(PY) -m pip install --quiet -e '.[ray]'
 	$(PY) -m pip install --quiet --no-deps hydra-ray-launcher==1.2.2
+
+# The README's pictures, made by the code: a small sweep, its report page in headless Chromium,
+# and one trial's storyboard (needs Debian's chromium).
+DOCS_TMP := /tmp/vlmplan-docs-images
+docs-images: install
+	rm -rf $(DOCS_TMP) && mkdir -p $(DOCS_TMP) docs/images
+	cd $(DOCS_TMP) && $(abspath $(PY)) -m vlmplan -m env=ycb_medium model=noisy_oracle planner=ol,cl_full,cl_short trials=2 cache.dir=$(DOCS_TMP)/cache hydra.sweep.dir=$(DOCS_TMP)/multirun
+	cd $(DOCS_TMP) && $(abspath $(PY)) -m analysis summary --out reports/summary.csv && $(abspath $(PY)) -m analysis report --summary reports/summary.csv --out reports
+	cp "$$(ls $(DOCS_TMP)/multirun/*_cl_short/trials/00/storyboard.png)" docs/images/storyboard.png
+	chromium --headless --no-sandbox --disable-gpu --hide-scrollbars --window-size=1280,1800 --screenshot=docs/images/report.png file://$(DOCS_TMP)/reports/index.html
 
 clean:
 	rm -rf $(VENV) multirun $(REPORT) .pytest_cache .mypy_cache .ruff_cache

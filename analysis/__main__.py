@@ -28,6 +28,17 @@ def _parser() -> argparse.ArgumentParser:
         "--tracking-uri", help="the store the summary came from (scene figure); default as summary"
     )
     r.add_argument("--experiment", default="vlmplan")
+    r.add_argument(
+        "--mlflow-ui", default="http://127.0.0.1:5000", help="where index.html links the runs"
+    )
+
+    g = commands.add_parser(
+        "guide", help="what to open after a sweep: the UI, the report, a storyboard"
+    )
+    g.add_argument("--tracking-uri", help="default: MLFLOW_TRACKING_URI, else ./mlflow.db")
+    g.add_argument("--experiment", default="vlmplan")
+    g.add_argument("--report", type=Path, default=Path("reports"))
+    g.add_argument("--mlflow-ui", default="http://127.0.0.1:5000")
 
     o = commands.add_parser("observations", help="the study's comparisons from a summary")
     o.add_argument("--summary", required=True, type=Path)
@@ -55,8 +66,13 @@ def main(argv: list[str] | None = None) -> int:
                 args.holm,
                 args.tracking_uri,
                 args.experiment,
+                args.mlflow_ui,
             )
             print(f"{args.out}: {len(written)} files")
+        elif args.command == "guide":
+            from analysis.guide import guide
+
+            print(guide(args.tracking_uri, args.experiment, args.report, args.mlflow_ui))
         else:
             from analysis.observations import markdown, observations
             from analysis.report import to_json

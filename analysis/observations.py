@@ -197,6 +197,8 @@ def _paired_block(tests: Sequence[PairTest], metric: str) -> dict[str, Any]:
     if metric not in TRIAL_RATES:
         return {}
     known = [t.paired for t in tests if t.paired is not None and t.paired.p_value is not None]
+    if not tests:
+        return {"paired": {"test": "mcnemar_exact", "scenarios": 0}}  # nothing compared
     if not known:
         return {"paired": {"test": "mcnemar_exact", "scenarios": 0, "note": NOTE_NOT_PAIRED}}
     return {
@@ -388,7 +390,7 @@ def sentence(obs: dict[str, Any]) -> str:
             f"the first in {paired['a_better_significant']}, the second in "
             f"{paired['b_better_significant']}."
         )
-    elif paired:
+    elif paired and paired.get("note"):
         text += f" {paired['note']}."
     if "first_plan_pairs" in obs:
         text += (

@@ -117,7 +117,7 @@ def mlflow_rate(tmp: Path, records: int) -> float:
     tracker.start_scenario()
     start = time.perf_counter()
     for _ in range(records):
-        tracker.log_trial(record, images, True)
+        tracker.log_trial(record, images)
     return records / (time.perf_counter() - start)
 
 

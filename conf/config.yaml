@@ -32,6 +32,7 @@ record:
   video_fps: 4        # frames per second of robot time
   images: true        # store the PNGs sent to the model
   scene_views: null   # start/end front views (report's scene figure); null: if the model takes images
+  storyboard: true    # storyboard.png per trial: each query's view, its plan, each action's outcome
 
 hydra:
   run:

@@ -98,6 +98,7 @@ class RecordConfig:
     # the start and end front views for the report's scene figure; null: where the model takes
     # images (its renderer exists); true also for a text-only model (one renderer per thread)
     scene_views: bool | None = None
+    storyboard: bool = True  # storyboard.png: each query's view, plan and action outcomes
 
 
 @dataclass

@@ -21,6 +21,7 @@ from vlmplan.planning.loop import PlannerSpec, TrialRunner
 from vlmplan.planning.pairing import FirstAnswers
 from vlmplan.records import TrialRecord, write_atomic
 from vlmplan.scenario import Scenario, scenario_of
+from vlmplan.storyboard import storyboard
 from vlmplan.tasks import get_task
 from vlmplan.tasks.spec import TaskSpec
 
@@ -28,6 +29,7 @@ if TYPE_CHECKING:
     from vlmplan.tracking import Tracker
 
 log = logging.getLogger(__name__)
+ALWAYS_STORED = ("motion.gif",)  # asked for by its own switch (record.video)
 
 
 @dataclass(frozen=True)
@@ -179,11 +181,13 @@ def _run_trials(
             record = dataclasses.replace(record, notes=(*record.notes, *differences))
         trial_dir = out_dir / "trials" / f"{index:02d}"
         record.write(trial_dir / "trial.json")
-        for image_name, png in images.items():
-            if cfg.record.images or image_name == "motion.gif":
-                write_atomic(trial_dir / image_name, png)
+        stored = {n: png for n, png in images.items() if cfg.record.images or n in ALWAYS_STORED}
+        if cfg.record.storyboard:
+            stored["storyboard.png"] = storyboard(record, images)
+        for image_name, png in stored.items():
+            write_atomic(trial_dir / image_name, png)
         if tracker is not None:
-            tracker.log_trial(record, images, cfg.record.images)
+            tracker.log_trial(record, stored)
         if on_trial is not None:
             on_trial(record, images)
         with lock:

@@ -13,6 +13,7 @@ import contextlib
 import fcntl
 import functools
 import hashlib
+import json
 import logging
 import os
 import random
@@ -56,6 +57,32 @@ FIRST_ANSWER, FIRST_FROM, PAIR, PID, HOST = (
     "vlmplan.host",
 )
 PARENT = "mlflow.parentRunId"
+# The MLflow UI opens an experiment on its model-training view (the runs table) with this kind,
+# not on the GenAI traces page; the note is the experiment's description.
+STUDY_VIEW = "study"  # the UI's shared view of the study: ?viewStateShareKey=study
+_STUDY_COLUMNS = ("GAR", "TCR", "CFP", "PCR", "NCR", "n_valid", "n_invalid", "cfp_n")
+EXPERIMENT_TAGS = {
+    "mlflow.experimentKind": "custom_model_development",
+    # The runs table with the study's metrics as its columns (the UI's "shared view" format).
+    f"mlflow.sharedViewState.{STUDY_VIEW}": json.dumps(
+        {
+            "selectedColumns": [f"metrics.`{m}`" for m in _STUDY_COLUMNS],
+            "orderByKey": "attributes.start_time",
+            "orderByAsc": False,
+        }
+    ),
+    "mlflow.note.content": (
+        "vlmplan: LLM/VLM high-level planners for pick-and-place. One run per scenario "
+        "(task/model/planner) with GAR, TCR, CFP, PCR, NCR and the valid trials as metrics; "
+        "its trials are nested under it (expand a row), each with trial.json and "
+        "storyboard.png among its artifacts."
+    ),
+}
+
+
+def ui_url(experiment_id: str, base: str = "http://127.0.0.1:5000") -> str:
+    """The MLflow UI's runs table of the experiment, in the study's view."""
+    return f"{base}/#/experiments/{experiment_id}/runs?viewStateShareKey={STUDY_VIEW}"
 
 
 def tracking_uri(cfg: DictConfig) -> str:
@@ -299,10 +326,19 @@ class Tracker:
             )
             if experiment is None:
                 self.experiment_id = _retrying(
-                    "create experiment", lambda: self.client.create_experiment(name)
+                    "create experiment",
+                    lambda: self.client.create_experiment(name, tags=EXPERIMENT_TAGS),
                 )
             else:
                 self.experiment_id = experiment.experiment_id
+                missing = {k: v for k, v in EXPERIMENT_TAGS.items() if k not in experiment.tags}
+                for key, value in missing.items():  # a store made before these tags existed
+                    _retrying(
+                        "tag experiment",
+                        functools.partial(
+                            self.client.set_experiment_tag, self.experiment_id, key, value
+                        ),
+                    )
         self.params = {
             "env": cfg.env.id,
             "model": cfg.model.id,
@@ -423,7 +459,9 @@ class Tracker:
         self.scenario_run_id = run_id
         return run_id
 
-    def log_trial(self, record: TrialRecord, images: dict[str, bytes], store_images: bool) -> str:
+    def log_trial(self, record: TrialRecord, images: dict[str, bytes]) -> str:
+        """One nested trial run: tags, params, metrics, ``trial.json`` and ``images`` (the
+        files to store with it, by name)."""
         from mlflow.entities import Metric, Param, RunTag
 
         assert self.scenario_run_id is not None
@@ -489,8 +527,7 @@ class Tracker:
                 with tempfile.TemporaryDirectory() as tmp:
                     (Path(tmp) / "trial.json").write_text(record.to_json(), encoding="utf-8")
                     for name, png in images.items():
-                        if store_images or name == "motion.gif":
-                            (Path(tmp) / name).write_bytes(png)
+                        (Path(tmp) / name).write_bytes(png)
                     _retrying("log trial artifacts", lambda: self.client.log_artifacts(run_id, tmp))
                 _retrying(
                     "finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED")

@@ -49,7 +49,7 @@ def test_every_file_is_written(report):
     envs = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")
     names = {f"table_{e}{s}" for e in envs for s in (".tex", ".md", ".csv")}
     names |= {"fig_cl_vs_ol.png", "fig_horizon.png", "fig_warm_start.png"}
-    names |= {"observations.json", "observations.md"}
+    names |= {"observations.json", "observations.md", "index.html"}
     assert {p.name for p in report.iterdir()} == names
     for fig in report.glob("*.png"):
         assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000

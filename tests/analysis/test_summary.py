@@ -38,7 +38,7 @@ def scenario(cfg, *records, finish: bool = True):
     tracker = Tracker(cfg, scenario_of(cfg), {"model_string": "x", "endpoint": ""}, PLANNER)
     tracker.resume_or_start_scenario(rerun=False)
     for r in records:
-        tracker.log_trial(dataclasses.replace(r, scenario=tracker.scenario.key), {}, False)
+        tracker.log_trial(dataclasses.replace(r, scenario=tracker.scenario.key), {})
     if finish:
         tracker.finish_scenario(scenario_metrics(tracker.scenario_outcomes()))
     return tracker.scenario_run_id

@@ -1,0 +1,43 @@
+"""What to open after a sweep: the MLflow UI on the study's runs table, the report page, and one
+trial's storyboard."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from analysis.summary import SummaryError, default_tracking_uri, store_exists
+
+
+def guide(tracking_uri: str | None, experiment: str, report: Path, mlflow_ui: str) -> str:
+    from vlmplan.tracking import KIND, open_experiment, search_all_runs, ui_url
+
+    uri = tracking_uri or default_tracking_uri()
+    if not store_exists(uri):
+        raise SummaryError(f"no MLflow store at {uri} (run a sweep, or pass --tracking-uri)")
+    client, experiment_id = open_experiment(uri, experiment)
+    if experiment_id is None:
+        raise SummaryError(f"no experiment {experiment!r} in {uri}")
+    lines = []
+    if uri.startswith("sqlite:///"):
+        lines.append(f"1. The MLflow UI:     .venv/bin/mlflow ui --backend-store-uri {uri}")
+        lines.append(f"   then open          {ui_url(experiment_id, mlflow_ui.rstrip('/'))}")
+    else:
+        lines.append(f"1. The MLflow UI:     {ui_url(experiment_id, mlflow_ui.rstrip('/'))}")
+    page = Path(report) / "index.html"
+    lines.append(f"2. The report page:   {page.resolve() if page.exists() else page}")
+    runs = search_all_runs(client, experiment_id, f"tags.`{KIND}` = 'trial'")
+    board = next(
+        (
+            Path(r.info.artifact_uri.removeprefix("file://")) / "storyboard.png"
+            for r in sorted(runs, key=lambda r: -r.info.start_time)
+            if r.info.artifact_uri.startswith(("file://", "/"))
+            and (Path(r.info.artifact_uri.removeprefix("file://")) / "storyboard.png").exists()
+        ),
+        None,
+    )
+    lines.append(
+        f"3. A storyboard:      {board}"
+        if board
+        else "3. A storyboard:      none stored (record.storyboard=false)"
+    )
+    return "\n".join(lines)

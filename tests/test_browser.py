@@ -1,0 +1,111 @@
+"""What a researcher sees, checked in headless Chromium (Debian's ``chromium``; these tests skip
+where it is missing): the MLflow UI opening on the study's runs table, and the report page."""
+
+from __future__ import annotations
+
+import base64
+import html
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from analysis import summary as summary_mod
+from analysis.report import write_report
+from vlmplan.run import run_scenario
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None, reason="headless Chromium is not installed (apt-get install chromium)"
+)
+
+
+def browse(url: str, screenshot: Path, budget_ms: int = 30_000) -> str:
+    """The page's text once its scripts have run (and a screenshot of it)."""
+    args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1920,1000",
+            f"--virtual-time-budget={budget_ms}"]  # fmt: skip
+    subprocess.run([*args, f"--screenshot={screenshot}", url], capture_output=True, timeout=180)
+    dom = subprocess.run([*args, "--dump-dom", url], capture_output=True, text=True, timeout=180)
+    return html.unescape(re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", dom.stdout)))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from tests.conftest import compose_config
+
+    work = tmp_path_factory.mktemp("store")
+    for planner in ("ol", "cl_full"):
+        cfg = compose_config(
+            [f"tracking.uri=sqlite:///{work / 'mlflow.db'}", f"cache.dir={work / 'cache'}",
+             "model=noisy_oracle", f"planner={planner}", "trials=2", "render.width=320",
+             "render.height=240"]
+        )  # fmt: skip
+        run_scenario(cfg, work / planner)
+    return work
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@needs_chromium
+def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
+    from vlmplan.tracking import open_experiment, ui_url
+
+    uri = f"sqlite:///{store / 'mlflow.db'}"
+    _, experiment_id = open_experiment(uri, "vlmplan")
+    port = _free_port()
+    mlflow = Path(sys.executable).with_name("mlflow")
+    server = subprocess.Popen(
+        [str(mlflow), "ui", "--backend-store-uri", uri, "--port", str(port)],
+        cwd=store, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2).close()
+                break
+            except OSError:
+                time.sleep(1)
+        shot = tmp_path / "ui.png"
+        text = browse(ui_url(experiment_id, f"http://127.0.0.1:{port}"), shot)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert "Training runs" in text  # the model-training view, not the GenAI traces page
+    assert "cube_easy/noisy_oracle/CL-F" in text and "cube_easy/noisy_oracle/OL" in text
+    # The study's metrics are the table's columns (PCR and NCR where a run defines them: none
+    # of these two-trial runs does), with the values beside the names.
+    header = text[text.find("Run Name") :]
+    assert re.search(r"Metrics Duration CFP GAR TCR cfp_n n_invalid n_valid", header), header[:300]
+    assert re.search(r"cube_easy/noisy_oracle/OL .{0,30}? ago [\d.]+s 1 1 1 2 0 2", header)
+    assert shot.stat().st_size > 20_000
+
+
+@pytest.mark.slow
+@needs_chromium
+def test_the_report_page_loads_with_its_tables_and_images(store, tmp_path):
+    uri = f"sqlite:///{store / 'mlflow.db'}"
+    summary = summary_mod.from_mlflow(uri)
+    out = tmp_path / "report"
+    write_report(summary, out, tracking_uri=uri, mlflow_ui="http://127.0.0.1:5000")
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert "http" not in page.replace("http://127.0.0.1:5000/#/experiments", "")  # no network
+    images = re.findall(r"src='data:image/png;base64,([^']+)'", page)
+    assert len(images) == 4 and all(base64.b64decode(i)[:4] == b"\x89PNG" for i in images)
+    assert page.count("<a href='http://127.0.0.1:5000/#/experiments/") == 2  # a link per scenario
+    shot = tmp_path / "page.png"
+    text = browse((out / "index.html").as_uri(), shot, budget_ms=5_000)
+    assert "Closed loop (CL-F) against open loop (OL)" in text and "cube_easy" in text
+    assert "noisy_oracle" in text and "CL-F" in text and "GAR" in text
+    assert shot.stat().st_size > 20_000

@@ -1,0 +1,39 @@
+"""Each trial's storyboard: the view at each query and at the end, the plan, each outcome."""
+
+from __future__ import annotations
+
+import io
+
+from PIL import Image
+
+from tests.test_tracking import by_kind, runs
+from vlmplan.run import run_scenario
+from vlmplan.storyboard import FRAME_W, PAD, _panels
+
+
+def test_a_storyboard_per_trial_beside_its_record_and_in_mlflow(make_cfg, tmp_path):
+    cfg = make_cfg("model=noisy_oracle", "model.swap_prob=0", "model.jitter=0.5",
+                   "model.malformed_prob=0", "planner=cl_short", "trials=1")  # fmt: skip
+    (record,) = run_scenario(cfg, tmp_path / "run").records
+    png = (tmp_path / "run" / "trials" / "00" / "storyboard.png").read_bytes()
+    board = Image.open(io.BytesIO(png))
+    assert board.width == (len(record.queries) + 1) * (FRAME_W + PAD) + PAD
+    images = {p.name: p.read_bytes() for p in (tmp_path / "run" / "trials" / "00").glob("*.png")}
+    panels = _panels(record, images)
+    assert all(frame is not None for frame, _ in panels)  # the views it rendered anyway
+    captions = [" ".join(t for t, _, _ in lines) for _, lines in panels]
+    for action in record.actions:
+        mark = "✔" if action.success else "✘"
+        assert f"{mark} {action.action}"[:40] in captions[action.query].replace("\n", "")
+    failed = [a for a in record.actions if not a.success]
+    assert failed, "the jittered places fail somewhere"  # so a ✘ with its feedback is shown
+    assert failed[0].feedback[:30] in " ".join(captions)
+    (trial,) = by_kind(runs(cfg.tracking.uri)[1], "trial")
+    client, _ = runs(cfg.tracking.uri)
+    assert "storyboard.png" in {a.path for a in client.list_artifacts(trial.info.run_id)}
+
+
+def test_no_storyboard_when_switched_off(make_cfg, tmp_path):
+    cfg = make_cfg("planner=ol", "trials=1", "record.storyboard=false")
+    run_scenario(cfg, tmp_path / "run")
+    assert not (tmp_path / "run" / "trials" / "00" / "storyboard.png").exists()
