@@ -5,18 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.summary import SummaryError, default_tracking_uri, store_exists
+from analysis.summary import open_store
 
 
 def guide(tracking_uri: str | None, experiment: str, report: Path, mlflow_ui: str) -> str:
-    from vlmplan.tracking import KIND, open_experiment, search_all_runs, ui_url
+    from vlmplan.tracking import KIND, search_all_runs, ui_url
 
-    uri = tracking_uri or default_tracking_uri()
-    if not store_exists(uri):
-        raise SummaryError(f"no MLflow store at {uri} (run a sweep, or pass --tracking-uri)")
-    client, experiment_id = open_experiment(uri, experiment)
-    if experiment_id is None:
-        raise SummaryError(f"no experiment {experiment!r} in {uri}")
+    uri, client, experiment_id = open_store(tracking_uri, experiment)
     lines = []
     if uri.startswith("sqlite:///"):
         lines.append(f"1. The MLflow UI:     .venv/bin/mlflow ui --backend-store-uri {uri}")

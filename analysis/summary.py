@@ -47,6 +47,20 @@ def store_exists(uri: str) -> bool:
     return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///") :]).exists()
 
 
+def open_store(tracking_uri: str | None, experiment: str) -> tuple[str, Any, str]:
+    """(URI, client, experiment id) of a store that exists and holds the experiment; else
+    :class:`SummaryError` saying what is missing (reading never creates a store)."""
+    from vlmplan.tracking import open_experiment
+
+    uri = tracking_uri or default_tracking_uri()
+    if not store_exists(uri):
+        raise SummaryError(f"no MLflow store at {uri} (run a sweep, or pass --tracking-uri)")
+    client, experiment_id = open_experiment(uri, experiment)
+    if experiment_id is None:
+        raise SummaryError(f"no experiment {experiment!r} in {uri}")
+    return uri, client, experiment_id
+
+
 def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") -> pd.DataFrame:
     """One row per scenario key of ``experiment``, its rates computed over its finished trial
     runs: runs of one scenario are merged by trial (the latest record of each initial condition
@@ -61,17 +75,11 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
         PLANNER_LABEL,
         SCENARIO,
         latest_by_trial,
-        open_experiment,
         outcome_from_run,
         search_all_runs,
     )
 
-    uri = tracking_uri or default_tracking_uri()
-    if not store_exists(uri):
-        raise SummaryError(f"no MLflow store at {uri} (run a sweep, or pass --tracking-uri)")
-    client, experiment_id = open_experiment(uri, experiment)
-    if experiment_id is None:
-        raise SummaryError(f"no experiment {experiment!r} in {uri}")
+    uri, client, experiment_id = open_store(tracking_uri, experiment)
     runs = search_all_runs(
         client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 from PIL import Image
 
@@ -31,6 +32,15 @@ def test_a_storyboard_per_trial_beside_its_record_and_in_mlflow(make_cfg, tmp_pa
     (trial,) = by_kind(runs(cfg.tracking.uri)[1], "trial")
     client, _ = runs(cfg.tracking.uri)
     assert "storyboard.png" in {a.path for a in client.list_artifacts(trial.info.run_id)}
+
+    # What make demo prints at its end: the UI on the study's view, the page, a storyboard.
+    from analysis.guide import guide
+
+    text = guide(cfg.tracking.uri, "vlmplan", tmp_path / "reports", "http://127.0.0.1:5000")
+    assert "/#/experiments/1/runs?viewStateShareKey=study" in text
+    assert "2. The report page:" in text and "index.html" in text
+    board = text.split("3. A storyboard:")[1].strip()
+    assert board.endswith("storyboard.png") and Path(board).read_bytes() == png
 
 
 def test_no_storyboard_when_switched_off(make_cfg, tmp_path):

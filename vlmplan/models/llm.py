@@ -15,9 +15,13 @@ import email.utils
 import logging
 import math
 import os
+import queue
 import random
 import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any
 
 from vlmplan.credentials import redact, register_secret
@@ -271,26 +275,52 @@ class LiteLLMModel:
         return cost, []
 
 
+class _RequestThreads:
+    """Daemon threads that send requests, reused from request to request (a thread per request
+    would give the allocator a new arena each time, and the process would grow), and never
+    holding up the process's exit (a request past its deadline is left to end on its own)."""
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._idle = 0
+
+    def submit(self, fn: Callable[..., Any], kwargs: dict[str, Any]) -> Future:
+        future: Future = Future()
+        with self._lock:
+            if self._idle:
+                self._idle -= 1
+            else:
+                threading.Thread(target=self._work, name="model-request", daemon=True).start()
+        self._queue.put((future, fn, kwargs))
+        return future
+
+    def _work(self) -> None:
+        while True:
+            future, fn, kwargs = self._queue.get()
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn(**kwargs))
+                except BaseException as err:  # handed to the caller
+                    future.set_exception(err)
+            with self._lock:
+                self._idle += 1
+
+
+_REQUESTS = _RequestThreads()
+
+
 def _completion_within(litellm, kwargs: dict[str, Any], seconds: float) -> Any:
     """``litellm.completion`` that returns within ``seconds`` in all (its own ``timeout`` bounds
     each wait for a byte, not the whole reply): a slower reply raises :class:`RequestDeadline`
-    and its thread is left to end on its own."""
-    box: dict[str, Any] = {}
-
-    def call() -> None:
-        try:
-            box["reply"] = litellm.completion(**kwargs)
-        except BaseException as err:  # handed to the caller
-            box["error"] = err
-
-    thread = threading.Thread(target=call, name="model-request", daemon=True)
-    thread.start()
-    thread.join(max(0.0, seconds))
-    if thread.is_alive():
-        raise RequestDeadline(f"Timeout: no complete reply within {seconds:.1f} s (model.timeout)")
-    if "error" in box:
-        raise box["error"]
-    return box["reply"]
+    and its request is left to end on its own."""
+    future = _REQUESTS.submit(litellm.completion, kwargs)
+    try:
+        return future.result(timeout=max(0.0, seconds))
+    except FutureTimeout:
+        raise RequestDeadline(
+            f"Timeout: no complete reply within {seconds:.1f} s (model.timeout)"
+        ) from None
 
 
 def _usage(usage: Any) -> tuple[tuple[int, int], list[str]]:
