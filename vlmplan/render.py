@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,10 +28,11 @@ def configure_gl() -> str:
 
 @dataclass(frozen=True)
 class Views:
-    """The two PNG views sent with a query."""
+    """The two PNG views sent with a query (and the front view's pixels, for the storyboard)."""
 
     front: bytes
     top: bytes
+    front_pixels: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, bytes]:
         return {"front": self.front, "top": self.top}
@@ -72,9 +73,8 @@ class SceneRenderer:
         return self._renderer.render()
 
     def views(self, data) -> Views:
-        return Views(
-            front=encode_png(self.render(data, "front")), top=encode_png(self.render(data, "top"))
-        )
+        front = self.render(data, "front")
+        return Views(encode_png(front), encode_png(self.render(data, "top")), front)
 
     def close(self) -> None:
         self._renderer.close()

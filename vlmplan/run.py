@@ -21,7 +21,6 @@ from vlmplan.planning.loop import PlannerSpec, TrialRunner
 from vlmplan.planning.pairing import FirstAnswers
 from vlmplan.records import TrialRecord, write_atomic
 from vlmplan.scenario import Scenario, scenario_of
-from vlmplan.storyboard import storyboard
 from vlmplan.tasks import get_task
 from vlmplan.tasks.spec import TaskSpec
 
@@ -29,7 +28,7 @@ if TYPE_CHECKING:
     from vlmplan.tracking import Tracker
 
 log = logging.getLogger(__name__)
-ALWAYS_STORED = ("motion.gif",)  # asked for by its own switch (record.video)
+ALWAYS_STORED = ("motion.gif", "storyboard.png")  # each asked for by its own switch
 
 
 @dataclass(frozen=True)
@@ -153,6 +152,7 @@ def _run_trials(
                 first_answers=first_answers,
                 release_checks=cfg.motion.release_checks,
                 trial_timeout=cfg.model.trial_timeout,
+                storyboard=cfg.record.storyboard,
                 scene_views=cfg.record.images
                 and (
                     model.takes_images
@@ -182,8 +182,6 @@ def _run_trials(
         trial_dir = out_dir / "trials" / f"{index:02d}"
         record.write(trial_dir / "trial.json")
         stored = {n: png for n, png in images.items() if cfg.record.images or n in ALWAYS_STORED}
-        if cfg.record.storyboard:
-            stored["storyboard.png"] = storyboard(record, images)
         for image_name, png in stored.items():
             write_atomic(trial_dir / image_name, png)
         if tracker is not None:

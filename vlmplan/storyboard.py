@@ -10,6 +10,7 @@ import io
 import textwrap
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 from vlmplan.records import TrialRecord
 
@@ -67,11 +68,18 @@ def _panels(record: TrialRecord, images: dict[str, bytes]) -> list[tuple[bytes |
     return panels
 
 
-def storyboard(record: TrialRecord, images: dict[str, bytes]) -> bytes:
-    """The storyboard PNG of one trial."""
+def storyboard(
+    record: TrialRecord, images: dict[str, bytes], pixels: dict[str, Any] | None = None
+) -> bytes:
+    """The storyboard PNG of one trial; ``pixels`` (by image name) spares decoding the PNGs
+    of views the trial still holds as arrays."""
     from PIL import Image, ImageDraw
 
     panels = _panels(record, images)
+    arrays = [
+        (pixels or {}).get(name)
+        for name in [q.images[0] if q.images else "" for q in record.queries] + ["final_front.png"]
+    ]
     lines_max = max(len(lines) for _, lines in panels)
     title_h = LINE_PX + 2 * PAD
     height = title_h + FRAME_H + PAD + lines_max * LINE_PX + PAD
@@ -85,8 +93,13 @@ def storyboard(record: TrialRecord, images: dict[str, bytes]) -> bytes:
     for i, (png, lines) in enumerate(panels):
         x = PAD + i * (FRAME_W + PAD)
         if png is not None:
-            frame = Image.open(io.BytesIO(png)).convert("RGB")
-            frame.thumbnail((FRAME_W, FRAME_H))
+            array = arrays[i]
+            frame = (
+                Image.fromarray(array) if array is not None else Image.open(io.BytesIO(png))
+            ).convert("RGB")
+            factor = max(1, -(-frame.width // FRAME_W), -(-frame.height // FRAME_H))
+            if factor > 1:
+                frame = frame.reduce(factor)  # a box filter: cheap, and enough for a strip
             sheet.paste(frame, (x, title_h))
         else:
             draw.rectangle([x, title_h, x + FRAME_W - 1, title_h + FRAME_H - 1], fill="#eeeeee")
@@ -101,5 +114,5 @@ def storyboard(record: TrialRecord, images: dict[str, bytes]) -> bytes:
             draw.text((x, y), text, fill=colour, font=_font(bold))
             y += LINE_PX
     buf = io.BytesIO()
-    sheet.save(buf, format="PNG", optimize=False)
+    sheet.save(buf, format="PNG", compress_level=1)  # fast: one per trial
     return buf.getvalue()

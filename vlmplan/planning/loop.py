@@ -24,6 +24,7 @@ from vlmplan.planning.pairing import FirstAnswers, answer_key
 from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
 from vlmplan.render import SceneRenderer, encode_png
 from vlmplan.scenario import Scenario
+from vlmplan.storyboard import storyboard
 from vlmplan.tasks.rules import PlaceEvent
 from vlmplan.tasks.sampling import initial_condition
 from vlmplan.tasks.scene import Scene
@@ -76,6 +77,7 @@ class _Trace:
     model_s: float = 0.0
     render_s: float = 0.0
     first_plan_from: str = "fresh"
+    pixels: dict = field(default_factory=dict)  # front views as arrays, for the storyboard
 
 
 class TrialRunner:
@@ -95,6 +97,7 @@ class TrialRunner:
         release_checks: bool = False,
         scene_views: bool = False,
         trial_timeout: float | None = None,
+        storyboard: bool = False,
     ) -> None:
         self.task = task
         self.scenario = scenario
@@ -103,6 +106,7 @@ class TrialRunner:
         # (``initial_front.png``, ``final_front.png``), for the report's scene figure.
         self.scene_views = scene_views
         self.trial_timeout = trial_timeout  # seconds; every query of a trial must end by then
+        self.storyboard = storyboard  # True: storyboard.png among the trial's images
         self._deadline: float | None = None
         self.model = model
         self.planner = planner
@@ -262,6 +266,8 @@ class TrialRunner:
         )
         if trace.frames:
             trace.images["motion.gif"] = _gif(trace.frames, self.video_fps)
+        if self.storyboard:
+            trace.images["storyboard.png"] = storyboard(record, trace.images, trace.pixels)
         return record, trace.images
 
     def _keep_scene_views(self, trace: _Trace, start_qpos) -> None:
@@ -278,7 +284,9 @@ class TrialRunner:
             )
             scene.data.qpos[:] = final
             self._mj_forward()
-        trace.images["final_front.png"] = encode_png(self.renderer.render(scene.data, "front"))
+        final = self.renderer.render(scene.data, "front")
+        trace.images["final_front.png"] = encode_png(final)
+        trace.pixels["final_front.png"] = final
         trace.render_s += time.perf_counter() - t0
 
     def _film(self, trace: _Trace) -> None:
@@ -368,6 +376,8 @@ class TrialRunner:
         if views is not None:
             image_names = (f"q{index:02d}_front.png", f"q{index:02d}_top.png")
             trace.images[image_names[0]], trace.images[image_names[1]] = views.front, views.top
+            if views.front_pixels is not None:
+                trace.pixels[image_names[0]] = views.front_pixels
         plan: list[Action] | None
         note = None
         try:
