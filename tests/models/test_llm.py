@@ -204,3 +204,20 @@ def test_refusals_and_client_errors_are_not_retried(tmp_path):
     ):
         _model(server.url, tmp_path).complete(Query(messages("x", None), None))
     assert len(server.requests) == 1
+
+
+def test_requests_reuse_their_threads(tmp_path):
+    """One thread per request would give the allocator a new arena each time: the process
+    would grow over a long sweep (test_long_run)."""
+    import threading
+
+    def request_threads():
+        return sum(t.name == "model-request" for t in threading.enumerate())
+
+    with FakeServer(lambda body, n: (200, completion("fine"))) as server:
+        model = _model(server.url, tmp_path)
+        model.complete(Query(messages("warm up", None), None))
+        before = request_threads()
+        for i in range(20):
+            model.complete(Query(messages(f"x{i}", None), None))
+    assert request_threads() == before

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -19,6 +22,7 @@ from tests.fakeserver import FakeServer, completion
 from vlmplan.run import run_scenario
 from vlmplan.tasks import get_task
 
+ROOT = Path(__file__).resolve().parents[2]
 TASK_IDS = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")
 SCENARIOS = ("cube_easy", "ycb_hard", "cube_easy", "ycb_hard")
 
@@ -61,7 +65,19 @@ def run_200_trials(tmp_path) -> list[float]:
 
 @pytest.mark.slow
 def test_memory_stays_flat_over_200_trials(tmp_path):
-    samples = run_200_trials(tmp_path)
+    # In a process of its own, as a sweep's job runs: what the other tests left in this one
+    # (a few GB, fragmented) is not the pipeline's memory.
+    code = (
+        "import json, sys; from pathlib import Path; "
+        "from tests.reliability.test_long_run import run_200_trials; "
+        "print(json.dumps(run_200_trials(Path(sys.argv[1]))))"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=1500,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    samples = json.loads(run.stdout.strip().splitlines()[-1])
     assert len(samples) == 200
     print("RSS (MB) every 10 trials:", [round(s) for s in samples[::10]])
     for start in range(0, 200, 50):  # within a scenario: nothing grows per trial

@@ -298,13 +298,20 @@ class _RequestThreads:
     def _work(self) -> None:
         while True:
             future, fn, kwargs = self._queue.get()
-            if future.set_running_or_notify_cancel():
-                try:
-                    future.set_result(fn(**kwargs))
-                except BaseException as err:  # handed to the caller
-                    future.set_exception(err)
-            with self._lock:
-                self._idle += 1
+            if not future.set_running_or_notify_cancel():
+                with self._lock:
+                    self._idle += 1
+                continue
+            try:
+                result, error = fn(**kwargs), None
+            except BaseException as err:  # handed to the caller
+                result, error = None, err
+            with self._lock:  # idle before the caller learns the outcome: its next request
+                self._idle += 1  # reuses this thread instead of starting one more
+            if error is None:
+                future.set_result(result)
+            else:
+                future.set_exception(error)
 
 
 _REQUESTS = _RequestThreads()
