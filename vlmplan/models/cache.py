@@ -33,6 +33,17 @@ CREATE TABLE IF NOT EXISTS responses (
 """
 
 
+@contextlib.contextmanager
+def connect(path: Path) -> Iterator[sqlite3.Connection]:
+    """A fresh autocommit connection to a SQLite file shared by processes. A generous busy
+    timeout: many workers may write at once; WAL lets readers continue."""
+    db = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+    try:
+        yield db
+    finally:
+        db.close()
+
+
 def request_key(model: str, endpoint: str | None, request: dict[str, Any]) -> str:
     blob = json.dumps(
         {"model": model, "endpoint": endpoint or "", "request": request}, sort_keys=True
@@ -53,14 +64,8 @@ class ResponseCache:
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
 
-    @contextlib.contextmanager
-    def _connect(self) -> Iterator[sqlite3.Connection]:
-        # A generous busy timeout: many workers may write at once; WAL lets readers continue.
-        db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
-        try:
-            yield db
-        finally:
-            db.close()
+    def _connect(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
+        return connect(self.path)
 
     def _run(self, operation: Callable[[sqlite3.Connection], T]) -> T:
         """Run on a fresh connection; a lock that outlasts the busy timeout is retried too."""

@@ -424,12 +424,16 @@ def _fatal_errors(litellm) -> tuple[type[BaseException], ...]:
         "BadRequestError",
         "UnprocessableEntityError",
     )
-    return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
+    return _error_types(litellm, names)
 
 
 def _not_fatal(litellm) -> tuple[type[BaseException], ...]:
     """Bad requests that belong to one query, not to the configuration: the trial is invalid."""
-    names = ("ContextWindowExceededError", "ContentPolicyViolationError")
+    return _error_types(litellm, ("ContextWindowExceededError", "ContentPolicyViolationError"))
+
+
+def _error_types(litellm, names: tuple[str, ...]) -> tuple[type[BaseException], ...]:
+    """The exception classes of these names that this litellm version has."""
     return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
 
 
@@ -443,7 +447,7 @@ def _retryable_errors(litellm) -> tuple[type[BaseException], ...]:
         "APIError",
         "BadGatewayError",
     )
-    return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
+    return _error_types(litellm, names)
 
 
 def _describe(err: BaseException) -> str:

@@ -23,9 +23,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from vlmplan.models.base import Reply
+from vlmplan.models.cache import connect
 
 log = logging.getLogger(__name__)
-BUSY_TIMEOUT_S = 60.0
 _LOCK_SLOTS = 1 << 20  # byte offsets for the per-answer locks (a clash only serialises two asks)
 
 SCHEMA = """
@@ -61,13 +61,8 @@ class FirstAnswers:
     def close(self) -> None:
         self._lock_file.close()
 
-    @contextlib.contextmanager
-    def _connect(self) -> Iterator[sqlite3.Connection]:
-        db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
-        try:
-            yield db
-        finally:
-            db.close()
+    def _connect(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
+        return connect(self.path)
 
     @contextlib.contextmanager
     def _locked(self, key: str) -> Iterator[None]:
