@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,8 @@ from vlmplan.config import register_configs
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 register_configs()
+# Derived files (the kinematic chains) in a directory of this test session, not the user's.
+os.environ.setdefault("VLMPLAN_CACHE_HOME", tempfile.mkdtemp(prefix="vlmplan-test-cache-"))
 
 
 def compose_config(overrides: list[str] | None = None) -> DictConfig:

@@ -393,3 +393,73 @@ def test_ray_cluster_launcher_config_composes():
     ray_cfg = cfg.hydra.launcher.ray
     assert cfg.hydra.launcher._target_.endswith("RayLauncher")
     assert ray_cfg.init.object_store_memory is None and ray_cfg.remote.num_cpus == 1
+
+
+def test_trials_are_recorded_by_one_writer_off_the_trial_threads(make_cfg, tmp_path):
+    """A trial hands its record over and goes on: with the store slowed to 0.2 s per call, a
+    trial's hand-over stays under 50 ms; at the end every trial is in the store with exactly
+    the files of its directory (a stale file of an earlier run into the directory is gone)."""
+    import threading
+
+    from mlflow.tracking import MlflowClient
+
+    from vlmplan.run import run_scenario
+    from vlmplan.tracking import Tracker
+
+    cfg = make_cfg("model=oracle", "planner=ol", "trials=4", "trial_workers=4")
+    out = tmp_path / "job"
+    (out / "trials" / "02").mkdir(parents=True)
+    (out / "trials" / "02" / "q09_front.png").write_bytes(b"stale")
+    handed: list[float] = []
+    writers: set[str] = set()
+    original_log, original_write = Tracker.log_trial, Tracker._write_trial
+
+    def timed_log(self, record, files):
+        start = time.perf_counter()
+        original_log(self, record, files)
+        handed.append(time.perf_counter() - start)
+
+    def slow_write(self, record, files):
+        writers.add(threading.current_thread().name)
+        time.sleep(0.2)
+        return original_write(self, record, files)
+
+    Tracker.log_trial, Tracker._write_trial = timed_log, slow_write
+    try:
+        result = run_scenario(cfg, out)
+    finally:
+        Tracker.log_trial, Tracker._write_trial = original_log, original_write
+    assert len(handed) == 4 and max(handed) < 0.05, handed
+    assert writers == {"mlflow-writer"}
+    assert result.metrics.n_valid == 4  # computed from the store, after the writer finished
+    client = MlflowClient(tracking_uri=result.tracking_uri)
+    trials = [r for r in client.search_runs(["1"]) if r.data.tags.get("vlmplan.kind") == "trial"]
+    assert sorted(int(r.data.tags["vlmplan.trial"]) for r in trials) == [0, 1, 2, 3]
+    for run in trials:
+        stored = {a.path for a in client.list_artifacts(run.info.run_id)}
+        index = int(run.data.tags["vlmplan.trial"])
+        assert stored == {p.name for p in (out / "trials" / f"{index:02d}").iterdir()}
+        assert "q09_front.png" not in stored and run.info.status == "FINISHED"
+
+
+def test_a_store_failure_on_the_writer_reaches_the_job():
+    """The writer's failure is raised by the next hand-over and by flush; later trials are not
+    written after it."""
+    from vlmplan.tracking import _Writer
+
+    written: list[int] = []
+
+    def write(n: int) -> None:
+        if n == 1:
+            raise RuntimeError("store gone")
+        written.append(n)
+
+    writer = _Writer(write)
+    writer.submit(0)
+    writer.submit(1)
+    with pytest.raises(RuntimeError, match="store gone"):
+        writer.flush()
+    with pytest.raises(RuntimeError, match="store gone"):
+        writer.submit(2)
+    writer.close()
+    assert written == [0]

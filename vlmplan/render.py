@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import atexit
+import copy
 import io
 import os
+import queue
 import shutil
+import threading
+import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from vlmplan.concurrency import once
+
+if TYPE_CHECKING:
+    from vlmplan.tasks.spec import TaskSpec
 
 
 def detect_gl_backend() -> str:
@@ -47,7 +59,8 @@ def encode_png(pixels: np.ndarray) -> bytes:
 
 
 class SceneRenderer:
-    """One off-screen renderer per scene, reused for every query (creating one costs ~50 ms)."""
+    """An off-screen renderer of a scene's model, used from the thread that made it (a GL
+    context is current in one thread). Creating one costs about 0.45 s on software GL."""
 
     def __init__(self, model, width: int = 640, height: int = 480) -> None:  # model: mujoco.MjModel
         configure_gl()
@@ -78,3 +91,102 @@ class SceneRenderer:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+@dataclass
+class RenderStats:
+    """What a :class:`SharedRenderer` did: views drawn, and seconds drawing them (on its thread)
+    and waiting for its thread (in the callers')."""
+
+    frames: int = 0
+    draw_s: float = 0.0
+    wait_s: float = 0.0
+
+
+class SharedRenderer:
+    """One task's renderer for every trial thread of the process.
+
+    The drawing runs on one thread of its own, which owns the GL context: one context instead of
+    one per trial thread (0.45 s each to create, and 16 of them at once made each view cost
+    2 to 6 s), and software GL gains nothing from a second drawing thread (2 threads: 21 ms a
+    view against 24 ms). The PNG encoding runs in the caller's thread, where it does run in
+    parallel (Pillow releases the interpreter lock). The caller's ``data`` must not change
+    until the call returns, which it cannot while its thread waits here. The pixels are those
+    of a :class:`SceneRenderer` of the scene's own model (rendering reads nothing the collision
+    checks change on a scene's model copy)."""
+
+    def __init__(self, model: Any, width: int = 640, height: int = 480) -> None:
+        self.width, self.height = width, height
+        self.stats = RenderStats()
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+        self._stats_lock = threading.Lock()
+        ready: Future = Future()
+        self._thread = threading.Thread(
+            target=self._serve, args=(model, ready), name="render", daemon=True
+        )
+        self._thread.start()
+        ready.result()  # a GL failure raises here, in the caller
+
+    def _serve(self, model: Any, ready: Future) -> None:
+        try:
+            renderer = SceneRenderer(model, self.width, self.height)
+        except BaseException as err:
+            ready.set_exception(err)
+            return
+        ready.set_result(None)
+        while True:
+            request = self._requests.get()
+            if request is None:
+                renderer.close()
+                return
+            data, cameras, future, asked = request
+            if not future.set_running_or_notify_cancel():
+                continue
+            start = time.perf_counter()
+            try:
+                frames = [renderer.render(data, camera) for camera in cameras]
+            except BaseException as err:
+                future.set_exception(err)
+                continue
+            end = time.perf_counter()
+            with self._stats_lock:
+                self.stats.frames += len(cameras)
+                self.stats.draw_s += end - start
+                self.stats.wait_s += start - asked
+            future.set_result(frames)
+
+    def _draw(self, data: Any, cameras: tuple[str, ...]) -> list[np.ndarray]:
+        future: Future = Future()
+        self._requests.put((data, cameras, future, time.perf_counter()))
+        return future.result()
+
+    def render(self, data: Any, camera: str) -> np.ndarray:
+        return self._draw(data, (camera,))[0]
+
+    def views(self, data: Any) -> Views:
+        front, top = self._draw(data, ("front", "top"))
+        return Views(encode_png(front), encode_png(top), front)
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._requests.put(None)
+            self._thread.join(timeout=10)
+
+
+_shared: list[SharedRenderer] = []
+
+
+@once
+def shared_renderer(task: TaskSpec, width: int = 640, height: int = 480) -> SharedRenderer:
+    """The process's renderer of ``task`` at this size (made on first use, closed at exit)."""
+    from vlmplan.tasks.scene import compiled_model
+
+    renderer = SharedRenderer(copy.deepcopy(compiled_model(task)), width, height)
+    _shared.append(renderer)
+    return renderer
+
+
+@atexit.register
+def _close_shared() -> None:
+    for renderer in _shared:
+        renderer.close()

@@ -180,12 +180,13 @@ def _run_trials(
                 log.warning("%s: %s", name, line)
             record = dataclasses.replace(record, notes=(*record.notes, *differences))
         trial_dir = out_dir / "trials" / f"{index:02d}"
+        _clear(trial_dir)  # a run into the same directory before: none of its files stay
         record.write(trial_dir / "trial.json")
         stored = {n: png for n, png in images.items() if cfg.record.images or n in ALWAYS_STORED}
         for image_name, png in stored.items():
             write_atomic(trial_dir / image_name, png)
         if tracker is not None:
-            tracker.log_trial(record, stored)
+            tracker.log_trial(record, trial_dir)
         if on_trial is not None:
             on_trial(record, images)
         with lock:
@@ -210,6 +211,8 @@ def _run_trials(
                         raise
             else:
                 done_records = [one(i) for i in todo]
+            if tracker is not None:
+                tracker.flush()  # every finished trial in the store, or the store's failure
     except BaseException:
         if tracker is not None:
             tracker.fail_scenario()
@@ -219,6 +222,8 @@ def _run_trials(
         for r in runners:
             r.close()
         first_answers.close()
+        if tracker is not None:
+            tracker.close()
     records = [r for r in done_records if r is not None]
     outcomes: list[TrialOutcome] | list[TrialRecord] = records
     if tracker is not None:
@@ -253,6 +258,14 @@ def _run_trials(
         tracker.uri if tracker else None,
         tracker.scenario_run_id if tracker else None,
     )
+
+
+def _clear(trial_dir: Path) -> None:
+    """Remove the files a trial of an earlier run left in ``trial_dir``."""
+    if trial_dir.is_dir():
+        for path in trial_dir.iterdir():
+            if path.is_file():
+                path.unlink()
 
 
 def _from_store(err: BaseException) -> bool:

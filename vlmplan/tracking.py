@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import random
 import socket
 import tempfile
@@ -298,6 +299,51 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
     return client, experiment.experiment_id if experiment is not None else None
 
 
+class _Writer:
+    """The thread that records a job's trials in MLflow, in the order they finish.
+
+    A trial thread hands its finished record over and goes on (its files are already on disk):
+    with 16 trials finishing together, each waited for the others' records under one lock, and
+    every store call of theirs competed with the trials' own work. A failure of the store is
+    raised in the next trial that finishes and by :meth:`flush`; the trials after it are not
+    recorded (their files stay on disk, and a rerun records them)."""
+
+    def __init__(self, write: Callable[..., Any]) -> None:
+        self._write = write
+        self._queue: queue.Queue = queue.Queue()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._serve, name="mlflow-writer", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self.error is None:
+                    self._write(*item)
+            except BaseException as err:
+                self.error = err
+            finally:
+                self._queue.task_done()
+
+    def submit(self, *item: Any) -> None:
+        if self.error is not None:
+            raise self.error
+        self._queue.put(item)
+
+    def flush(self) -> None:
+        """Wait until every trial handed over is recorded; raise the store's failure, if any."""
+        self._queue.join()
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+
+
 class Tracker:
     """The MLflow side of one job: its scenario run and its trial runs."""
 
@@ -364,6 +410,7 @@ class Tracker:
         }
         self.run_name = scenario.label
         self.scenario_run_id: str | None = None
+        self._writer: _Writer | None = None
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held while this job runs the scenario (see :func:`scenario_lock`)."""
@@ -435,6 +482,7 @@ class Tracker:
 
     def scenario_outcomes(self) -> list[TrialOutcome]:
         """Every recorded trial of this scenario, the latest per initial condition."""
+        self.flush()
         return [outcome_from_run(run) for _, run in sorted(self.recorded_trials().items())]
 
     def start_scenario(self) -> str:
@@ -459,10 +507,29 @@ class Tracker:
         self.scenario_run_id = run_id
         return run_id
 
-    def log_trial(self, record: TrialRecord, images: dict[str, bytes]) -> str:
-        """One nested trial run: tags, params, metrics, ``trial.json`` and ``images`` (the
-        files to store with it, by name)."""
-        from mlflow.entities import Metric, Param, RunTag
+    def log_trial(self, record: TrialRecord, files: Path) -> None:
+        """Record a finished trial as a nested trial run: tags, params, metrics and the files
+        in ``files`` (its ``trial.json`` and images) as its artifacts. The writing happens on
+        the job's writer thread; :meth:`flush` waits for it."""
+        if self._writer is None:
+            self._writer = _Writer(self._write_trial)
+        self._writer.submit(record, files)
+
+    def flush(self) -> None:
+        """Every trial handed to :meth:`log_trial` is in the store (or its failure raised)."""
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        """End the writer thread (after the trials handed over are written)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def _write_trial(self, record: TrialRecord, files: Path) -> str:
+        """One nested trial run, in four store calls: the run with its tags, its metrics and
+        params in one batch, its files, its end."""
+        from mlflow.entities import Metric, Param
 
         assert self.scenario_run_id is not None
         now = int(time.time() * 1000)
@@ -521,14 +588,11 @@ class Tracker:
                         run_id,
                         metrics=metrics,
                         params=[Param(k, v) for k, v in self.params.items()],
-                        tags=[RunTag(k, v) for k, v in tags.items()],
                     ),
                 )
-                with tempfile.TemporaryDirectory() as tmp:
-                    (Path(tmp) / "trial.json").write_text(record.to_json(), encoding="utf-8")
-                    for name, png in images.items():
-                        (Path(tmp) / name).write_bytes(png)
-                    _retrying("log trial artifacts", lambda: self.client.log_artifacts(run_id, tmp))
+                _retrying(
+                    "log trial artifacts", lambda: self.client.log_artifacts(run_id, str(files))
+                )
                 _retrying(
                     "finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED")
                 )
@@ -540,6 +604,7 @@ class Tracker:
     def finish_scenario(self, metrics: ScenarioMetrics) -> None:
         from mlflow.entities import Metric
 
+        self.flush()
         run_id = self.scenario_run_id
         assert run_id is not None
         now = int(time.time() * 1000)
@@ -558,6 +623,12 @@ class Tracker:
             )
 
     def fail_scenario(self) -> None:
+        """The job failed or was stopped: the trials that finished are recorded (unless the
+        store is what failed), then the scenario run is marked FAILED."""
+        try:
+            self.flush()
+        except Exception as err:
+            log.debug("trials not recorded: %s", err)
         run_id = self.scenario_run_id
         if run_id is not None:
             _retrying("fail scenario run", lambda: self.client.set_terminated(run_id, "FAILED"))

@@ -1,5 +1,9 @@
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import mujoco
 import numpy as np
 import pytest
@@ -100,3 +104,37 @@ def test_numpy_evaluation_matches_the_pytorch_kinematics_chain():
     fast_pose, fast_jac = kin.fast.fk_jacobian(q)
     assert np.abs(fast_pose - pose.numpy()).max() < 1e-12
     assert np.abs(fast_jac - jac.numpy()).max() < 1e-12
+
+
+def test_the_stored_chain_is_the_built_chain_bit_for_bit(tmp_path, monkeypatch):
+    """The chain's arrays are stored once and read back exactly by the next process, which
+    then needs neither torch nor pytorch-kinematics (3 s of every start-up)."""
+    from vlmplan.motion import kinematics
+    from vlmplan.tasks import get_task
+
+    monkeypatch.setenv("VLMPLAN_CACHE_HOME", str(tmp_path))
+    task = get_task("cube_easy")
+    built, built_limits = kinematics._chain_arrays(task)  # nothing stored: built
+    (stored_file,) = (tmp_path / "chains").glob("panda-*.npz")
+    read, read_limits = kinematics._chain_arrays(task)  # read back
+    for name, array in built.arrays().items():
+        assert (
+            np.array_equal(array, read.arrays()[name]) and array.dtype == read.arrays()[name].dtype
+        )
+    assert np.array_equal(built_limits, read_limits)
+    q = np.random.default_rng(5).uniform(read_limits[0], read_limits[1], size=(32, 7))
+    for a, b in zip(built.fk_jacobian(q), read.fk_jacobian(q), strict=True):
+        assert np.array_equal(a, b)
+
+    code = (
+        "import sys; from vlmplan.motion.kinematics import kinematics_for; "
+        "from vlmplan.tasks import get_task; kinematics_for(get_task('cube_easy')); "
+        "print('torch' in sys.modules, 'pytorch_kinematics' in sys.modules)"
+    )
+    env = {**os.environ, "VLMPLAN_CACHE_HOME": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["False", "False"], out.stderr
+
+    stored_file.write_bytes(b"not an npz")  # a damaged file is built again, not trusted
+    again, _ = kinematics._chain_arrays(task)
+    assert np.array_equal(again.arrays()["pre"], built.arrays()["pre"])

@@ -14,7 +14,25 @@ import numpy as np
 class NumpyChain:
     """Forward kinematics and geometric Jacobian of a serial pytorch-kinematics chain."""
 
-    def __init__(self, chain) -> None:
+    def __init__(self, pre: np.ndarray, axes: np.ndarray, joint_of: np.ndarray, post: np.ndarray):
+        """``pre[j]``: the fixed offset before joint ``j``'s rotation about ``axes[j]`` (joint
+        ``joint_of[j]`` of q); ``post``: the offset after the last (see :meth:`of_chain`)."""
+        self.pre = list(pre)
+        self.axes = list(axes)
+        self.joint_of = [int(j) for j in joint_of]
+        self.post = np.asarray(post, dtype=np.float64)
+        self.n = len(self.pre)
+        self._pre = np.stack(self.pre).astype(np.float64)
+        self._axes = np.stack(self.axes).astype(np.float64)
+        self._z_axes = bool(np.all(self._axes == (0.0, 0.0, 1.0)))
+        # Per joint: the fixed offset's translation, and its rotation folded into the joint's
+        # (R_j = R_pre_j @ rot(axis_j, q_j)).
+        self._pre_t = self._pre[:, :3, 3].copy()
+        self._pre_r = self._pre[:, :3, :3].copy()
+
+    @classmethod
+    def of_chain(cls, chain) -> NumpyChain:
+        """The arrays of a ``pytorch_kinematics.SerialChain``."""
         offsets = chain._static_offsets.detach().cpu().numpy().astype(np.float64)
         types = chain.joint_type_indices.cpu().numpy()
         joints = chain._joint_indices_clamped.cpu().numpy()
@@ -25,28 +43,25 @@ class NumpyChain:
             raise ValueError("prismatic joints are not supported")
         eef = int(chain._serial_eef_frame_idx)
         # Fold the fixed frames into the offsets before each revolute joint and after the last.
-        self.pre: list[np.ndarray] = []  # offset before joint j's rotation
-        self.axes: list[np.ndarray] = []
-        self.joint_of: list[int] = []
+        pre, axes, joint_of = [], [], []
         acc = np.eye(4)
         for frame in range(eef + 1):
             acc = acc @ offsets[frame]
             if types[frame] == 1:
-                self.pre.append(acc)
-                self.axes.append(
-                    chain.axes[joints[frame]].detach().cpu().numpy().astype(np.float64)
-                )
-                self.joint_of.append(int(joints[frame]))
+                pre.append(acc)
+                axes.append(chain.axes[joints[frame]].detach().cpu().numpy().astype(np.float64))
+                joint_of.append(int(joints[frame]))
                 acc = np.eye(4)
-        self.post = acc
-        self.n = len(self.pre)
-        self._pre = np.stack(self.pre)
-        self._axes = np.stack(self.axes)
-        self._z_axes = bool(np.all(self._axes == (0.0, 0.0, 1.0)))
-        # Per joint: the fixed offset's translation, and its rotation folded into the joint's
-        # (R_j = R_pre_j @ rot(axis_j, q_j)).
-        self._pre_t = self._pre[:, :3, 3].copy()
-        self._pre_r = self._pre[:, :3, :3].copy()
+        return cls(np.stack(pre), np.stack(axes), np.asarray(joint_of), acc)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What :meth:`__init__` takes, to store (``np.savez``) and build again bit for bit."""
+        return {
+            "pre": self._pre,
+            "axes": self._axes,
+            "joint_of": np.asarray(self.joint_of),
+            "post": self.post,
+        }
 
     def _rotations(self, q: np.ndarray) -> np.ndarray:
         """(B, n, 3, 3) rotations about each joint's axis (Rodrigues, as pytorch-kinematics)."""

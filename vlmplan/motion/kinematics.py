@@ -8,11 +8,15 @@ chain's Jacobian, batched over targets and restarts on the CPU.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
+import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from vlmplan.concurrency import once
 from vlmplan.motion.chain import NumpyChain
 from vlmplan.tasks.scene import (
     HOME_QPOS,
@@ -54,15 +58,9 @@ class PandaKinematics:
     """Forward and inverse kinematics of the scene's Panda (world frame in, world frame out)."""
 
     def __init__(self, task: TaskSpec) -> None:
-        import pytorch_kinematics as pk
-        import torch
-
-        torch.set_num_threads(1)  # building only; evaluation is NumPy (vlmplan.motion.chain)
         _single_threaded_blas()
-        full = pk.build_chain_from_mjcf(scene_xml(task), body=ROBOT_BASE_BODY)
-        self.chain = pk.SerialChain(full, TCP_SITE).to(dtype=torch.float64)
-        self.fast = NumpyChain(self.chain)  # the same chain, evaluated without torch overhead
-        limits = np.asarray(self.chain.get_joint_limits(), dtype=float)
+        self.task = task
+        self.fast, limits = _chain_arrays(task)  # the chain, evaluated without torch overhead
         self.lower, self.upper = limits[0], limits[1]
         model = compiled_model(task)
         import mujoco
@@ -72,6 +70,11 @@ class PandaKinematics:
         base = model.body(ROBOT_BASE_BODY).id
         self.base_pos = data.xpos[base].copy()
         self.base_rot = data.xmat[base].reshape(3, 3).copy()
+
+    @functools.cached_property
+    def chain(self):  # -> pytorch_kinematics.SerialChain
+        """The pytorch-kinematics chain itself (built on first use: the tests compare with it)."""
+        return _torch_chain(self.task)
 
     # -- frames ------------------------------------------------------------------------------
     def _to_base(self, poses_world: np.ndarray) -> np.ndarray:
@@ -251,7 +254,60 @@ def _single_threaded_blas() -> None:
     threadpool_limits(limits=1, user_api="blas")
 
 
-@functools.cache
+# Bumped when the stored arrays change meaning; the key also holds pytorch-kinematics' version and
+# the MJCF, so a changed robot or library builds the chain again.
+CHAIN_FORMAT = 1
+
+
+def cache_home() -> Path:
+    """Where derived files shared by every run of this user live: ``VLMPLAN_CACHE_HOME``, else
+    ``$XDG_CACHE_HOME/vlmplan``, else ``~/.cache/vlmplan``."""
+    explicit = os.environ.get("VLMPLAN_CACHE_HOME")
+    if explicit:
+        return Path(explicit)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vlmplan"
+
+
+def _torch_chain(task: TaskSpec):  # -> pytorch_kinematics.SerialChain
+    import pytorch_kinematics as pk
+    import torch
+
+    torch.set_num_threads(1)  # building only; evaluation is NumPy (vlmplan.motion.chain)
+    full = pk.build_chain_from_mjcf(scene_xml(task), body=ROBOT_BASE_BODY)
+    return pk.SerialChain(full, TCP_SITE).to(dtype=torch.float64)
+
+
+def _chain_arrays(task: TaskSpec) -> tuple[NumpyChain, np.ndarray]:
+    """The task's chain in NumPy and its joint limits (2, 7).
+
+    Building it imports torch and pytorch-kinematics and parses the MJCF: about 3 s of every
+    process's start-up. The arrays are stored in :func:`cache_home` under a key of the MJCF
+    and the library's version, and read back bit for bit by the next process."""
+    from importlib.metadata import version
+
+    key = f"{CHAIN_FORMAT}|{version('pytorch-kinematics')}|{scene_xml(task)}"
+    path = cache_home() / "chains" / f"panda-{hashlib.sha256(key.encode()).hexdigest()[:24]}.npz"
+    try:
+        with np.load(path) as stored:
+            arrays = {name: stored[name] for name in stored.files}
+        limits = arrays.pop("limits")
+        return NumpyChain(**arrays), limits
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # not there yet, or unreadable: build it
+    chain = _torch_chain(task)
+    fast = NumpyChain.of_chain(chain)
+    limits = np.asarray(chain.get_joint_limits(), dtype=float)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
+        np.savez(tmp, limits=limits, **fast.arrays())
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only home: every process builds the chain
+    return fast, limits
+
+
+@once
 def kinematics_for(task: TaskSpec) -> PandaKinematics:
-    """One chain per task and process (building it parses the MJCF, about 1 s)."""
+    """One chain per task and process (read from :func:`cache_home`, else built)."""
     return PandaKinematics(task)

@@ -22,7 +22,7 @@ from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
 from vlmplan.planning import prompts
 from vlmplan.planning.pairing import FirstAnswers, answer_key
 from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
-from vlmplan.render import SceneRenderer, encode_png
+from vlmplan.render import SharedRenderer, encode_png, shared_renderer
 from vlmplan.scenario import Scenario
 from vlmplan.storyboard import storyboard
 from vlmplan.tasks.rules import PlaceEvent
@@ -116,18 +116,14 @@ class TrialRunner:
         self.video_fps = video_fps
         self.executor.film_fps = video_fps
         self._size = (width, height)
-        self._renderer: SceneRenderer | None = None
 
     @property
-    def renderer(self) -> SceneRenderer:
-        if self._renderer is None:
-            self._renderer = SceneRenderer(self.scene.model, *self._size)
-        return self._renderer
+    def renderer(self) -> SharedRenderer:
+        """The process's renderer of this task (shared by the job's trial threads)."""
+        return shared_renderer(self.task, *self._size)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Nothing of the runner's own is left open (the shared renderer closes at exit)."""
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:

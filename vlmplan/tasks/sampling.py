@@ -6,7 +6,6 @@ same conditions, whatever else has been sampled before.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vlmplan.concurrency import once
 from vlmplan.tasks import layout
 from vlmplan.tasks.spec import ObjectSpec, TaskSpec
 
@@ -158,7 +158,7 @@ def _sample(
     return [(o.name, poses[o.name]) for o in task.objects]
 
 
-@functools.cache
+@once
 def _verifier(task: TaskSpec):
     from vlmplan.motion.executor import MotionExecutor
     from vlmplan.tasks.scene import Scene
@@ -207,7 +207,7 @@ def _check_index(task: TaskSpec, index: object) -> None:
         )
 
 
-@functools.cache
+@once
 def _stored() -> dict:
     if not CONDITIONS_FILE.exists():
         return {}
@@ -215,7 +215,7 @@ def _stored() -> dict:
     return data if data.get("sampler_version") == SAMPLER_VERSION else {}
 
 
-@functools.cache
+@once
 def initial_condition(task: TaskSpec, index: int) -> InitialCondition:
     """The ``index``-th initial condition of ``task`` (0 to 49), the same on every run.
 

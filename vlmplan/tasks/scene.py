@@ -7,7 +7,6 @@ reset, motion and rendering reuse it instead of rebuilding anything per trial or
 from __future__ import annotations
 
 import copy
-import functools
 import logging
 import sys
 import types
@@ -15,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlmplan.concurrency import once
 from vlmplan.tasks import layout
 from vlmplan.tasks.spec import ObjectSpec, Receptacle, TaskSpec
 
@@ -44,7 +44,7 @@ def _quiet_robosuite() -> None:
         sys.modules["robosuite.macros_private"] = private
 
 
-@functools.cache
+@once
 def scene_xml(task: TaskSpec) -> str:
     """The task's MJCF, assembled from robosuite's models (cached per process)."""
     _quiet_robosuite()
@@ -110,7 +110,7 @@ def _camera_poses() -> list[tuple[str, tuple[float, float, float], tuple[float, 
     return [("front", tuple(front_pos), front_axes), ("top", top_pos, top_axes)]
 
 
-@functools.cache
+@once
 def compiled_model(task: TaskSpec):  # -> mujoco.MjModel
     import mujoco
 
