@@ -9,7 +9,8 @@ from analysis.summary import open_store
 
 
 def guide(tracking_uri: str | None, experiment: str, report: Path, mlflow_ui: str) -> str:
-    from vlmplan.tracking import KIND, search_all_runs, ui_url
+    from vlmplan.store import KIND, search_all_runs
+    from vlmplan.tracking import ui_url
 
     uri, client, experiment_id = open_store(tracking_uri, experiment)
     lines = []

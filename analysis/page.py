@@ -104,11 +104,11 @@ def run_links(summary: pd.DataFrame, tracking_uri: str, experiment: str, ui: str
     """Scenario run id -> its page in the MLflow UI, where the summary came from a store."""
     if "scenario_run" not in summary.columns:
         return {}
-    from analysis.summary import store_exists
+    from vlmplan.store import store_exists
 
     if not store_exists(tracking_uri):
         return {}
-    from vlmplan.tracking import open_experiment
+    from vlmplan.store import open_experiment
 
     _, experiment_id = open_experiment(tracking_uri, experiment)
     if experiment_id is None:

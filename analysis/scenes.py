@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.summary import ENV_ORDER, store_exists
+from analysis.summary import ENV_ORDER
+from vlmplan.store import store_exists
 
 log = logging.getLogger(__name__)
 START_VIEWS = ("q00_front.png", "initial_front.png")
@@ -32,7 +33,7 @@ def scene_frames(summary: pd.DataFrame, tracking_uri: str, experiment: str) -> l
     """One pair of views per task of the summary, where the store has them."""
     if "scenario" not in summary.columns or not store_exists(tracking_uri):
         return []
-    from vlmplan.tracking import KIND, SCENARIO, TRIAL, VALID, open_experiment, search_all_runs
+    from vlmplan.store import KIND, SCENARIO, TRIAL, VALID, open_experiment, search_all_runs
 
     client, experiment_id = open_experiment(tracking_uri, experiment)
     if experiment_id is None:

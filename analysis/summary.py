@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -39,20 +38,17 @@ class SummaryError(ValueError):
 
 def default_tracking_uri() -> str:
     """As the pipeline writes: ``MLFLOW_TRACKING_URI``, else ``mlflow.db`` in this directory."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+    from vlmplan.store import resolve_uri
 
-
-def store_exists(uri: str) -> bool:
-    """False for a SQLite file that is not there (reading would create an empty store)."""
-    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///") :]).exists()
+    return resolve_uri()
 
 
 def open_store(tracking_uri: str | None, experiment: str) -> tuple[str, Any, str]:
     """(URI, client, experiment id) of a store that exists and holds the experiment; else
     :class:`SummaryError` saying what is missing (reading never creates a store)."""
-    from vlmplan.tracking import open_experiment
+    from vlmplan.store import open_experiment, resolve_uri, store_exists
 
-    uri = tracking_uri or default_tracking_uri()
+    uri = resolve_uri(explicit=tracking_uri)
     if not store_exists(uri):
         raise SummaryError(f"no MLflow store at {uri} (run a sweep, or pass --tracking-uri)")
     client, experiment_id = open_experiment(uri, experiment)
@@ -66,7 +62,7 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
     runs: runs of one scenario are merged by trial (the latest record of each initial condition
     stands), different scenarios never are."""
     from vlmplan.metrics import scenario_metrics
-    from vlmplan.tracking import (
+    from vlmplan.store import (
         FIRST_ANSWER,
         KIND,
         MODEL_LABEL,
@@ -75,9 +71,9 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
         PLANNER_LABEL,
         SCENARIO,
         latest_by_trial,
-        outcome_from_run,
         search_all_runs,
     )
+    from vlmplan.store import from_mlflow as outcome_of
 
     uri, client, experiment_id = open_store(tracking_uri, experiment)
     runs = search_all_runs(
@@ -112,7 +108,7 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
     for key, trial_runs in by_scenario.items():
         newest = max(trial_runs, key=lambda r: (r.info.start_time, r.info.run_id))
         tags = newest.data.tags
-        metrics = scenario_metrics([outcome_from_run(r) for r in latest[key].values()])
+        metrics = scenario_metrics([outcome_of(r) for r in latest[key].values()])
         row: dict[str, object] = {
             "env": newest.data.params["env"],
             "model": tags[MODEL_LABEL],
@@ -121,7 +117,7 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
         values = metrics.as_dict()
         row.update({k: math.nan if values[k] is None else values[k] for k in RATES})
         row.update({k: values[k] for k in ("n_valid", "n_invalid", "cfp_n", *COUNTS)})
-        row.update(_outcome_strings([outcome_from_run(r) for r in latest[key].values()]))
+        row.update(_outcome_strings([outcome_of(r) for r in latest[key].values()]))
         ol = open_loop.get(tags.get(PAIR, "")) if tags.get(PLANNER_LABEL) != "OL" else None
         if ol is not None:  # the OL -> CL pairing: trials of both, and those sharing a first plan
             mine = first_answers(key)

@@ -7,15 +7,10 @@ parsed plan still violates it.
 
 from __future__ import annotations
 
-import json
-import tempfile
 from collections.abc import Iterable, Iterator
-from pathlib import Path
 from typing import Any
 
 import pandas as pd
-
-from analysis.summary import default_tracking_uri, store_exists
 
 
 def trial_records(
@@ -23,43 +18,36 @@ def trial_records(
     experiment: str = "vlmplan",
     scenarios: Iterable[str] | None = None,
 ) -> Iterator[dict[str, Any]]:
-    """The trial records (``trial.json`` as dicts, with the scenario's labels as
-    ``model_label`` and ``planner_label``) of each scenario's latest finished trial run per
-    initial condition, as the summary counts them; optionally only those of the given scenario
-    keys (a summary's ``scenario`` column)."""
-    from vlmplan.tracking import (
-        KIND,
-        MODEL_LABEL,
-        PLANNER_LABEL,
-        SCENARIO,
-        latest_by_trial,
-        open_experiment,
-        search_all_runs,
-    )
+    """What :func:`rule_violations` reads of each trial record (read as a ``TrialRecord``),
+    with the scenario's labels as ``model_label`` and ``planner_label``: of each scenario's
+    latest finished trial run per initial condition, as the summary counts them; optionally
+    only those of the given scenario keys (a summary's ``scenario`` column)."""
+    from vlmplan import store
 
-    uri = tracking_uri or default_tracking_uri()
-    if not store_exists(uri):
+    uri = store.resolve_uri(explicit=tracking_uri)
+    if not store.store_exists(uri):
         return
-    client, experiment_id = open_experiment(uri, experiment)
+    client, experiment_id = store.open_experiment(uri, experiment)
     if experiment_id is None:
         return
-    wanted = set(scenarios) if scenarios is not None else None
-    runs = search_all_runs(
-        client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
-    )
-    by_scenario: dict[str, list[Any]] = {}
-    for run in runs:
-        key = run.data.tags.get(SCENARIO)
-        if key and (wanted is None or key in wanted):
-            by_scenario.setdefault(key, []).append(run)
-    with tempfile.TemporaryDirectory() as tmp:
-        for trial_runs in by_scenario.values():
-            for run in latest_by_trial(trial_runs).values():
-                path = client.download_artifacts(run.info.run_id, "trial.json", tmp)
-                record = json.loads(Path(path).read_text(encoding="utf-8"))
-                record["model_label"] = run.data.tags.get(MODEL_LABEL, record["model"])
-                record["planner_label"] = run.data.tags.get(PLANNER_LABEL, record["planner"])
-                yield record
+    runs = [
+        run
+        for trial_runs in store.finished_trial_runs(client, experiment_id, scenarios).values()
+        for run in store.latest_by_trial(trial_runs).values()
+    ]
+    for run, record in store.trial_records(client, runs):
+        yield {
+            "env": record.env,
+            "model": record.model,
+            "planner": record.planner,
+            "model_label": run.data.tags.get(store.MODEL_LABEL, record.model),
+            "planner_label": run.data.tags.get(store.PLANNER_LABEL, record.planner),
+            "valid": record.valid,
+            "queries": [
+                {"violations": q.violations, "violated_rules": list(q.violated_rules)}
+                for q in record.queries
+            ],
+        }
 
 
 def rule_violations(records: Iterable[dict[str, Any]]) -> pd.DataFrame:

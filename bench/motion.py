@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vlmplan.models.oracle_search import OracleSearch  # noqa: E402
 from vlmplan.motion.executor import MotionExecutor  # noqa: E402
+from vlmplan.motion.sandbox import MotionSandbox  # noqa: E402
 from vlmplan.tasks import get_task, task_ids  # noqa: E402
 from vlmplan.tasks.sampling import initial_condition  # noqa: E402
 from vlmplan.tasks.scene import Scene  # noqa: E402
@@ -58,11 +59,11 @@ def _one_pass(conditions: int) -> tuple[list[float], list[tuple[bool, float]]]:
         task = get_task(task_id)
         scene = Scene(task)
         executor = MotionExecutor(scene)
-        search = OracleSearch(task)
+        search = OracleSearch(task, MotionSandbox(task))
         for index in range(conditions):
             scene.reset(initial_condition(task, index).as_dict())
             executor.reset()
-            plan = search.plan(executor, [])
+            plan = search.plan(executor.state(), [])
             for action in plan.actions:
                 start = time.perf_counter()
                 outcome = executor.execute(action.name, action.objects, action.params)

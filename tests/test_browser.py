@@ -59,7 +59,8 @@ def _free_port() -> int:
 @pytest.mark.slow
 @needs_chromium
 def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
-    from vlmplan.tracking import open_experiment, ui_url
+    from vlmplan.store import open_experiment
+    from vlmplan.tracking import ui_url
 
     uri = f"sqlite:///{store / 'mlflow.db'}"
     _, experiment_id = open_experiment(uri, "vlmplan")

@@ -70,7 +70,7 @@ def runs(uri: str, experiment: str = "vlmplan"):
     from mlflow.entities import ViewType
     from mlflow.tracking import MlflowClient
 
-    from vlmplan.tracking import _store_init_lock
+    from vlmplan.store import store_init_lock as _store_init_lock
 
     with _store_init_lock(uri):  # as vlmplan's writers do: never read a store mid-creation
         client = MlflowClient(tracking_uri=uri)

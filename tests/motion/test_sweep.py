@@ -10,6 +10,7 @@ import pytest
 from vlmplan.models.oracle_search import OracleSearch
 from vlmplan.motion.collision import CollisionWorld
 from vlmplan.motion.executor import SWEEP_STEP, MotionExecutor
+from vlmplan.motion.sandbox import MotionSandbox
 from vlmplan.tasks import get_task
 from vlmplan.tasks.sampling import initial_condition
 from vlmplan.tasks.scene import Scene
@@ -161,11 +162,11 @@ def test_no_sweep_step_passes_over_a_contact(monkeypatch):
 
     monkeypatch.setattr(MotionExecutor, "_sweep_piece", recording)
     monkeypatch.setattr(MotionExecutor, "_points_at", points_at, raising=False)
-    search = OracleSearch(task)
+    search = OracleSearch(task, MotionSandbox(task))
     for index in range(2):
         scene.reset(initial_condition(task, index).as_dict())
         ex.reset()
-        for action in search.plan(ex, []).actions[:4]:
+        for action in search.plan(ex.state(), []).actions[:4]:
             assert ex.execute(action.name, action.objects, action.params).success
     assert checked["steps"] > 300 and checked["close"] > 30  # far and near steps were seen
 

@@ -169,7 +169,7 @@ def test_absurd_usage_is_unknown_and_a_local_server_is_not_priced():
         answer = _ask(_model(s.url))
         priced = _ask(_model(s.url, price_per_mtok=[1.0, 2.0]))
     assert (answer.prompt_tokens, answer.completion_tokens, answer.cost_usd) == (0, 50, 0.0)
-    assert any("prompt_tokens -100000000 refused" in n for n in answer.extra["notes"])
+    assert any("prompt_tokens -100000000 refused" in n for n in answer.notes)
     assert priced.cost_usd == pytest.approx(50 * 2.0 / 1e6)
 
 

@@ -253,7 +253,7 @@ def test_render_size_is_configurable():
 @pytest.mark.slow
 def test_shipped_conditions_regenerate_bit_for_bit():
     """The shipped file is what the seeded sampler (with its real-pick check) draws."""
-    from vlmplan.tasks.sampling import sample_initial_condition
+    from vlmplan.conditions import sample_initial_condition
 
     for task_id in TASKS:
         task = get_task(task_id)

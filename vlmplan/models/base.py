@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
-    from vlmplan.motion.executor import MotionExecutor
     from vlmplan.parsing import Action
     from vlmplan.tasks.rules import PlaceEvent
+    from vlmplan.tasks.scene import Scene, SceneState
     from vlmplan.tasks.spec import TaskSpec
 
 
@@ -26,12 +26,48 @@ class ModelConfigError(ValueError):
     """A model that cannot run as configured (a missing key, a missing package)."""
 
 
+class Outcome(Protocol):
+    """What a simulated action tells a planner."""
+
+    @property
+    def success(self) -> bool: ...
+
+    @property
+    def feedback(self) -> str: ...
+
+    @property
+    def motion_s(self) -> float: ...
+
+
+class Sandbox(Protocol):
+    """Scratch simulation a scripted planner may run (``vlmplan.motion.sandbox``)."""
+
+    @property
+    def scene(self) -> Scene: ...
+
+    @property
+    def release_checks(self) -> bool: ...
+
+    def load(self, state: SceneState) -> None: ...
+
+    def pick(self, obj: str) -> Outcome: ...
+
+    def place(self, obj: str, x: float, y: float, theta: float) -> Outcome: ...
+
+    def snapshot(self) -> object: ...
+
+    def restore(self, snap: object) -> None: ...
+
+
 @dataclass(frozen=True)
 class PlanningContext:
-    """Privileged facts for scripted planners (the oracle); language models never see them."""
+    """Privileged facts for scripted planners (the oracle); language models never see them.
+    ``state`` is a frozen copy of the live scene; ``sandbox`` makes a scratch simulation of the
+    task (the planning layer passes the motion stack's)."""
 
     task: TaskSpec
-    executor: MotionExecutor
+    state: SceneState
+    sandbox: Callable[[TaskSpec], Sandbox]
     executed: tuple[PlaceEvent, ...]
     previous_plan: tuple[Action, ...]
     previous_outcomes: tuple[tuple[bool, str], ...]
@@ -55,7 +91,7 @@ class Reply:
     cost_usd: float = 0.0
     cache_hit: bool = False
     latency_s: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()  # what the trial record should say about this reply
     finish_reason: str | None = None  # as the service reported it; None where it has none
 
 

@@ -8,7 +8,6 @@ This is what makes every closed-loop planner start from open loop's very respons
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -18,6 +17,8 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
+
+from vlmplan.store import file_lock, sqlite_busy
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -57,12 +58,8 @@ class ResponseCache:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Switching a new database to WAL takes an exclusive lock that SQLite's busy handler
         # does not wait for: processes starting together create it one at a time.
-        with open(str(self.path) + ".lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                self._run(lambda db: (db.execute("PRAGMA journal_mode=WAL"), db.execute(SCHEMA)))
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+        with file_lock(Path(str(self.path) + ".lock")):
+            self._run(lambda db: (db.execute("PRAGMA journal_mode=WAL"), db.execute(SCHEMA)))
 
     def _connect(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
         return connect(self.path)
@@ -75,7 +72,7 @@ class ResponseCache:
                 with self._connect() as db:
                     return operation(db)
             except sqlite3.OperationalError as err:
-                if "locked" not in str(err) and "busy" not in str(err):
+                if not sqlite_busy(err):
                     raise
                 if time.monotonic() > deadline:
                     raise

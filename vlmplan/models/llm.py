@@ -117,7 +117,6 @@ class LiteLLMModel:
                     0.0,
                     True,
                     0.0,
-                    {"cached_cost_usd": hit.get("cost_usd", 0.0)},
                     finish_reason=hit.get("finish_reason"),
                 )
         reply = self._call(request, query.deadline)
@@ -203,7 +202,7 @@ class LiteLLMModel:
                     cost,
                     False,
                     time.perf_counter() - start,
-                    {"notes": [*notes, *cost_note]} if notes or cost_note else {},
+                    notes=(*notes, *cost_note),
                     finish_reason=finish_reason,
                 )
             except fatal as err:

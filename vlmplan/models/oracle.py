@@ -47,7 +47,7 @@ class OracleModel:
 
     def plan(self, query: Query) -> tuple[list[Action], str]:
         ctx = query.context
-        key = _state_key(ctx.task.id, ctx.executor.scene.state_bytes(), ctx.executed)
+        key = _state_key(ctx.task.id, ctx.state.state_bytes(), ctx.executed)
         with self._lock:
             known = self._plans.get(key)
         if known is None and self._disk is not None:
@@ -59,8 +59,8 @@ class OracleModel:
         searches = self._local.__dict__.setdefault("searches", {})
         search = searches.get(ctx.task.id)
         if search is None:
-            search = searches[ctx.task.id] = OracleSearch(ctx.task)
-        found = search.plan(ctx.executor, ctx.executed)
+            search = searches[ctx.task.id] = OracleSearch(ctx.task, ctx.sandbox(ctx.task))
+        found = search.plan(ctx.state, ctx.executed)
         with self._lock:
             self._plans[key] = tuple(found.actions)
             for state, events, next_index in found.checkpoints:
@@ -119,7 +119,7 @@ class NoisyOracleModel(OracleModel):
         rng = random.Random(f"{o.get('seed', 0)}/{ctx.task.id}/{ctx.trial}/{ctx.query_index}")
         if rng.random() < float(o.get("malformed_prob", 0.0)):
             text = '{"Reasoning": "I will pick the objects one by one", "Full Plan": [pick(red), place(red, 0.1, 0.2)'
-            return Reply(text, latency_s=time.perf_counter() - start, extra={"noise": "malformed"})
+            return Reply(text, latency_s=time.perf_counter() - start)
         noise = []
         if ctx.previous_plan and rng.random() < float(o.get("anchor_prob", 0.0)):
             actions = list(ctx.previous_plan)[_executed_count(ctx) :]
@@ -144,7 +144,7 @@ class NoisyOracleModel(OracleModel):
             out,
             "Noisy oracle (synthetic): " + ("; ".join(noise) if noise else "no mistakes this time"),
         )
-        return Reply(text, latency_s=time.perf_counter() - start, extra={"noise": noise})
+        return Reply(text, latency_s=time.perf_counter() - start)
 
 
 def _executed_count(ctx) -> int:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vlmplan.motion.executor import MotionExecutor
+from vlmplan.models.base import Sandbox
 from vlmplan.parsing import Action
 from vlmplan.tasks import layout
 from vlmplan.tasks.rules import (
@@ -25,7 +25,7 @@ from vlmplan.tasks.rules import (
     RightAfter,
     Rule,
 )
-from vlmplan.tasks.scene import Scene, footprint
+from vlmplan.tasks.scene import Scene, SceneState, footprint
 from vlmplan.tasks.spec import Receptacle, TaskSpec
 
 GRID_STEP = 0.012  # m between candidate placements
@@ -111,23 +111,13 @@ class OraclePlan:
 class OracleSearch:
     """Plans on a scratch scene; the live scene is only read."""
 
-    def __init__(self, task: TaskSpec) -> None:
+    def __init__(self, task: TaskSpec, sandbox: Sandbox) -> None:
         self.task = task
-        self.scratch = Scene(task)
-        self.executor = MotionExecutor(self.scratch)
+        self.sandbox = sandbox
+        self.scratch: Scene = sandbox.scene
         self._strategy = PACKINGS[0]
 
-    def _copy_from(self, live: MotionExecutor) -> None:
-        self.scratch.data.qpos[:] = live.scene.data.qpos
-        self.scratch.data.qvel[:] = live.scene.data.qvel
-        self.scratch.held = live.scene.held
-        self.executor.grip = live.grip
-        self.executor.release_checks = live.release_checks  # simulate as the live run executes
-        import mujoco
-
-        mujoco.mj_forward(self.scratch.model, self.scratch.data)
-
-    def plan(self, live: MotionExecutor, executed: Sequence[PlaceEvent]) -> OraclePlan:
+    def plan(self, live: SceneState, executed: Sequence[PlaceEvent]) -> OraclePlan:
         """A full plan from the live state, given the placements executed so far. Packing
         strategies are tried in turn until one places every object."""
         best: OraclePlan | None = None
@@ -140,11 +130,9 @@ class OracleSearch:
         assert best is not None
         return best
 
-    def _plan(
-        self, live: MotionExecutor, executed: Sequence[PlaceEvent], strategy: str
-    ) -> OraclePlan:
+    def _plan(self, live: SceneState, executed: Sequence[PlaceEvent], strategy: str) -> OraclePlan:
         self._strategy = strategy
-        self._copy_from(live)
+        self.sandbox.load(live)  # simulated as the live run executes (its release semantics)
         task, scene = self.task, self.scratch
         targets = target_receptacles(task)
         done = {
@@ -161,7 +149,7 @@ class OracleSearch:
         checkpoints: list[tuple[bytes, tuple[PlaceEvent, ...], int]] = []
         for obj in order:
             if scene.held != obj:
-                outcome = self.executor.pick(obj)
+                outcome = self.sandbox.pick(obj)
                 if not outcome.success:
                     return OraclePlan(
                         actions, False, f"cannot pick {obj}: {outcome.feedback}", checkpoints
@@ -190,13 +178,12 @@ class OracleSearch:
         inside = [o for o in self.task.object_names if o != obj and scene.receptacle_of(o)]
         for x, y, theta in self._candidates(obj, rec):
             x, y, theta = round(x, 3), round(y, 3), round(theta, 3)
-            snap, grip = self.scratch.snapshot(), self.executor.grip
-            outcome = self.executor.place(obj, x, y, theta)
+            snap = self.sandbox.snapshot()
+            outcome = self.sandbox.place(obj, x, y, theta)
             if outcome.success and self._at_rest_in_place(obj, rec, inside):
                 return Action("place", (obj,), {"x": x, "y": y, "theta": theta})
             if outcome.success:  # settled out of place (no release checks): try the next one
-                self.scratch.restore(snap)
-                self.executor.grip = grip
+                self.sandbox.restore(snap)
                 continue
             if outcome.motion_s > 0.002:
                 costly += 1
@@ -208,7 +195,7 @@ class OracleSearch:
         """Without release checks a place succeeds wherever the object settles: the oracle
         keeps it only if the object rests in its receptacle and every object that was in one
         still is."""
-        if self.executor.release_checks:
+        if self.sandbox.release_checks:
             return True  # the executor rejected any release that moved things
         scene = self.scratch
         return scene.receptacle_of(obj) == rec.name and all(

@@ -7,26 +7,19 @@ It re-scores old runs after a fix, and checks that a result reproduces on anothe
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import threading
-from pathlib import Path
 from typing import Any
 
 from vlmplan.models.base import ModelConfigError, ModelServiceError, Query, Reply
 from vlmplan.records import TrialRecord
+from vlmplan.store import KIND, PARENT, resolve_uri, search_all_runs, trial_records
 
 
 class ReplayModel:
     def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
         self.id = options.get("id", "replay")
         self.source = options.get("source")
-        self.uri = (
-            options.get("tracking_uri")
-            or os.environ.get("MLFLOW_TRACKING_URI")
-            or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
-        )
+        self.uri = resolve_uri(options.get("tracking_uri"))
         self.expect = {"env": options.get("expect_env"), "planner": options.get("expect_planner")}
         self.takes_images = False
         self.recorded: dict[int, TrialRecord] = {}
@@ -50,7 +43,7 @@ class ReplayModel:
             raise ModelConfigError(
                 f"model.source={self.source}: no such run in {self.uri} ({type(err).__name__})"
             ) from err
-        if run.data.tags.get("vlmplan.kind") != "scenario":
+        if run.data.tags.get(KIND) != "scenario":
             raise ModelConfigError(f"model.source={self.source} is not a vlmplan scenario run")
         self.source_params = dict(run.data.params)
         for key, want in self.expect.items():
@@ -59,15 +52,13 @@ class ReplayModel:
                     f"model.source={self.source} recorded {key}={self.source_params.get(key)}, but this job has {key}={want}"
                 )
         # The recorded responses are text: a text-only replay; images would not change them.
-        trials = client.search_runs(
-            [run.info.experiment_id],
-            f"tags.`mlflow.parentRunId` = '{self.source}' and attributes.status = 'FINISHED'",
+        trials = search_all_runs(
+            client,
+            run.info.experiment_id,
+            f"tags.`{PARENT}` = '{self.source}' and attributes.status = 'FINISHED'",
         )
-        with tempfile.TemporaryDirectory() as tmp:
-            for t in trials:
-                path = client.download_artifacts(t.info.run_id, "trial.json", tmp)
-                record = TrialRecord.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
-                self.recorded.setdefault(record.trial, record)
+        for _, record in trial_records(client, trials):
+            self.recorded.setdefault(record.trial, record)
         if not self.recorded:
             raise ModelConfigError(f"model.source={self.source} has no finished trial runs")
 

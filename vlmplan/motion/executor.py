@@ -18,22 +18,24 @@ import mujoco
 import numpy as np
 
 from vlmplan.motion.collision import Collision, CollisionWorld
+from vlmplan.motion.gripper import (
+    FINGER_MARGIN,
+    GRASP_DEPTH,
+    MAX_HALF_OPENING,
+    RELEASE_OPENING,
+    TIP_BELOW_TCP,
+    grasp_yaw_candidates,
+)
 from vlmplan.motion.kinematics import PandaKinematics, kinematics_for, top_down_pose
 from vlmplan.motion.timing import Segment, SegmentTimer, TimingError
 from vlmplan.tasks import layout
-from vlmplan.tasks.sampling import grasp_yaw_candidates
-from vlmplan.tasks.scene import Scene, quat_to_mat
+from vlmplan.tasks.scene import Scene, SceneState, quat_to_mat
 
 log = logging.getLogger(__name__)
 
 TRAVEL_Z = layout.TABLE_TOP_Z + 0.28  # TCP height for moves between objects
 APPROACH_CLEARANCE = 0.10  # above the grasp or release pose, when TRAVEL_Z is out of reach
-GRASP_DEPTH = layout.GRASP_DEPTH
 RELEASE_GAP = 0.001  # m: a released object's lowest point above its support (docs/motion.md)
-FINGER_MARGIN = 0.01  # open fingers clear a narrow object by this much on each side
-RELEASE_OPENING = 0.006  # and open this much beyond it to let go
-MAX_HALF_OPENING = 0.04
-TIP_BELOW_TCP = 0.005  # the pads' lowest point below the TCP
 SWEEP_STEP = 0.008  # m: no point of the movers moves further between two collision checks...
 CLEAR_MARGIN = 0.02  # m: ...unless it is further than that from everything (MuJoCo's margin)
 VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
@@ -184,6 +186,16 @@ class MotionExecutor:
         """Forget the grip; call after ``scene.reset``."""
         self.grip = None
         self.world.physics_mode()
+
+    def state(self) -> SceneState:
+        """A frozen copy of the scene and the grip, for planners to read (never the live one)."""
+        data = self.scene.data
+        qpos, qvel = data.qpos.copy(), data.qvel.copy()
+        qpos.setflags(write=False)
+        qvel.setflags(write=False)
+        return SceneState(
+            self.scene.task.id, qpos, qvel, self.scene.held, self.grip, self.release_checks
+        )
 
     # -- public API ----------------------------------------------------------------------------
     def execute(

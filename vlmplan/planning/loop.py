@@ -7,6 +7,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+from vlmplan.conditions import initial_condition
 from vlmplan.credentials import redact
 from vlmplan.metrics import trial_metrics, violation_flags
 from vlmplan.models.base import (
@@ -18,6 +19,7 @@ from vlmplan.models.base import (
     Reply,
 )
 from vlmplan.motion.executor import MotionExecutor
+from vlmplan.motion.sandbox import MotionSandbox
 from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
 from vlmplan.planning import prompts
 from vlmplan.planning.pairing import FirstAnswers, answer_key
@@ -26,7 +28,6 @@ from vlmplan.render import SharedRenderer, encode_png, shared_renderer
 from vlmplan.scenario import Scenario
 from vlmplan.storyboard import storyboard
 from vlmplan.tasks.rules import PlaceEvent
-from vlmplan.tasks.sampling import initial_condition
 from vlmplan.tasks.scene import Scene
 from vlmplan.tasks.spec import TaskSpec
 from vlmplan.tasks.state_text import domain_description, state_text
@@ -344,7 +345,8 @@ class TrialRunner:
             trace.render_s += render_s
         context = PlanningContext(
             self.task,
-            self.executor,
+            self.executor.state(),
+            MotionSandbox,
             tuple(trace.events),
             tuple(previous),
             tuple(outcomes),
@@ -365,7 +367,7 @@ class TrialRunner:
         else:
             reply = self.model.complete(query)
         trace.model_s += reply.latency_s
-        trace.notes.extend(f"query {index}: {note}" for note in reply.extra.get("notes", ()))
+        trace.notes.extend(f"query {index}: {note}" for note in reply.notes)
         if reply.finish_reason not in (None, "length", *ANSWERED):
             trace.notes.append(f"query {index}: finish_reason {reply.finish_reason!r}")
         image_names: tuple[str, ...] = ()

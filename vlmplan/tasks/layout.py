@@ -28,19 +28,6 @@ REACH_MAX = 0.70
 # Clearance kept between the footprints of staged objects, and to a receptacle's outer edge.
 STAGING_GAP = 0.012
 RECEPTACLE_GAP = 0.03  # room for a finger between an object and a receptacle's wall
-# A Panda fingertip seen from above, for the graspability check: thickness along the closing
-# axis and width across it, and the margin the fingers open beyond an object's width.
-FINGER_THICKNESS = 0.022
-FINGER_WIDTH = 0.03
-FINGER_MARGIN = 0.010
-MAX_OPENING = 0.08
-GRASP_DEPTH = 0.025  # the fingertips close this far below an object's top
-# The hand above the fingers, seen from above: half extents along and across the closing axis,
-# and the height of its lowest point above the TCP (from robosuite's Panda hand mesh bounds).
-PALM_HALF_LENGTH = 0.105
-PALM_HALF_WIDTH = 0.034
-PALM_ABOVE_TCP = 0.028
-GRASP_CLEARANCE = 0.006
 
 
 def distance_to_base(xy: np.ndarray) -> np.ndarray:

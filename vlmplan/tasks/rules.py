@@ -55,9 +55,6 @@ class Rule:
     def violated(self, seq: LogicalSequence) -> bool:
         raise NotImplementedError
 
-    def objects(self) -> tuple[str, ...]:
-        return ()
-
 
 @dataclass(frozen=True)
 class Before(Rule):
@@ -69,9 +66,6 @@ class Before(Rule):
     def violated(self, seq: LogicalSequence) -> bool:
         ib, ia = seq.index(self.b), seq.index(self.a)
         return ib is not None and (ia is None or ia > ib)
-
-    def objects(self) -> tuple[str, ...]:
-        return (self.a, self.b)
 
     def __str__(self) -> str:
         return f"before({self.a}, {self.b})"
@@ -88,9 +82,6 @@ class Adjacent(Rule):
         ia, ib = seq.index(self.a), seq.index(self.b)
         return ia is None or ib is None or abs(ia - ib) != 1
 
-    def objects(self) -> tuple[str, ...]:
-        return (self.a, self.b)
-
     def __str__(self) -> str:
         return f"adjacent({self.a}, {self.b})"
 
@@ -105,9 +96,6 @@ class RightAfter(Rule):
     def violated(self, seq: LogicalSequence) -> bool:
         ia, ib = seq.index(self.a), seq.index(self.b)
         return ia is None or ib is None or ib != ia + 1
-
-    def objects(self) -> tuple[str, ...]:
-        return (self.b, self.a)
 
     def __str__(self) -> str:
         return f"right_after({self.b}, {self.a})"
@@ -124,9 +112,6 @@ class NotAdjacent(Rule):
         ia, ib = seq.index(self.a), seq.index(self.b)
         return ia is not None and ib is not None and abs(ia - ib) == 1
 
-    def objects(self) -> tuple[str, ...]:
-        return (self.a, self.b)
-
     def __str__(self) -> str:
         return f"not_adjacent({self.a}, {self.b})"
 
@@ -137,9 +122,6 @@ class NotFirst(Rule):
 
     def violated(self, seq: LogicalSequence) -> bool:
         return seq.index(self.a) == 0
-
-    def objects(self) -> tuple[str, ...]:
-        return (self.a,)
 
     def __str__(self) -> str:
         return f"not_first({self.a})"
@@ -154,9 +136,6 @@ class NotLast(Rule):
     def violated(self, seq: LogicalSequence) -> bool:
         return seq.places_every_object and seq.index(self.a) == len(seq.order) - 1
 
-    def objects(self) -> tuple[str, ...]:
-        return (self.a,)
-
     def __str__(self) -> str:
         return f"not_last({self.a})"
 
@@ -170,9 +149,6 @@ class In(Rule):
 
     def violated(self, seq: LogicalSequence) -> bool:
         return seq.final.get(self.a) != self.receptacle
-
-    def objects(self) -> tuple[str, ...]:
-        return (self.a,)
 
     def __str__(self) -> str:
         return f"in({self.a}, {self.receptacle})"
@@ -208,11 +184,6 @@ class PlaceOnce(Rule):
 
     def __str__(self) -> str:
         return "place_once"
-
-
-def violations(rules: Sequence[Rule], seq: LogicalSequence) -> list[bool]:
-    """One flag per rule, in the task's order: True where the sequence violates it."""
-    return [rule.violated(seq) for rule in rules]
 
 
 def violated_rules(rules: Sequence[Rule], seq: LogicalSequence) -> list[Rule]:

@@ -24,12 +24,12 @@ ROBOT_PREFIX = "robot0_"
 GRIPPER_PREFIX = "gripper0_right_"
 ARM_JOINTS = tuple(f"{ROBOT_PREFIX}joint{i}" for i in range(1, 8))
 FINGER_JOINTS = (f"{GRIPPER_PREFIX}finger_joint1", f"{GRIPPER_PREFIX}finger_joint2")
-EEF_BODY = f"{GRIPPER_PREFIX}eef"
 TCP_SITE = f"{GRIPPER_PREFIX}grip_site"
+# Each finger joint's range, open at home (the gripper's geometry is in vlmplan.motion.gripper).
+FINGER_TRAVEL = 0.04
 ROBOT_BASE_BODY = f"{ROBOT_PREFIX}base"
 # Home: the arm folded back over its base, gripper down, out of the cameras' way.
 HOME_QPOS = np.array([0.0, -1.2, 0.0, -3.0, 0.0, 1.8, 0.785])
-CAMERAS = ("front", "top")
 
 
 def _quiet_robosuite() -> None:
@@ -118,6 +118,23 @@ def compiled_model(task: TaskSpec):  # -> mujoco.MjModel
 
 
 @dataclass(frozen=True)
+class SceneState:
+    """A frozen copy of a live scene: what a planner may read, and simulate from (see
+    ``vlmplan.motion.sandbox``). ``grip`` is the motion stack's hold on ``held``, opaque here."""
+
+    task_id: str
+    qpos: np.ndarray
+    qvel: np.ndarray
+    held: str | None
+    grip: object | None
+    release_checks: bool
+
+    def state_bytes(self) -> bytes:
+        """The same bytes as the live scene's :meth:`Scene.state_bytes`."""
+        return self.qpos.tobytes() + (self.held or "").encode()
+
+
+@dataclass(frozen=True)
 class ObjectPose:
     """An object's pose as the rest of the code uses it: position and yaw (and full quat)."""
 
@@ -196,7 +213,7 @@ class Scene:
         mujoco.mj_resetData(self.model, self.data)
         self.held = None
         self.set_arm(HOME_QPOS)
-        self.set_fingers(0.04)
+        self.set_fingers(FINGER_TRAVEL)
         for name, (x, y, z, yaw) in object_poses.items():
             self.set_object_pose(name, np.array([x, y, z]), yaw_quat(yaw))
         mujoco.mj_forward(self.model, self.data)
@@ -209,8 +226,8 @@ class Scene:
         return self.data.qpos[self.arm_qadr].copy()
 
     def set_fingers(self, half_opening: float) -> None:
-        """Each finger's travel from the centre, in metres (0 closed, 0.04 fully open)."""
-        h = float(np.clip(half_opening, 0.0, 0.04))
+        """Each finger's travel from the centre, in metres (0 closed, FINGER_TRAVEL fully open)."""
+        h = float(np.clip(half_opening, 0.0, FINGER_TRAVEL))
         self.data.qpos[self.finger_qadr] = (h, -h)
         self.data.qvel[self.finger_dadr] = 0.0
 

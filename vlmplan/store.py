@@ -1,0 +1,366 @@
+"""The MLflow store, for every part that reads or writes it: where it is, how to wait for it,
+how trial runs map to trial outcomes and records. mlflow is imported on first use only.
+
+- **Where**: :func:`resolve_uri`, one precedence for the pipeline, replay and the analysis.
+- **Waiting**: :func:`retrying` retries known-transient failures only (a locked SQLite store,
+  a busy or unreachable server), with jittered back-off; :func:`check_store` fails in seconds
+  on a server that does not answer; :func:`file_lock` serialises what MLflow cannot do
+  concurrently (creating a SQLite schema) and one scenario per store (:func:`scenario_lock`).
+- **Mapping**: :func:`to_mlflow` (a trial record's tags and metrics) and :func:`from_mlflow` (a
+  trial run's outcome) are each other's inverse; :func:`trial_records` downloads the records.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import functools
+import hashlib
+import json
+import logging
+import os
+import random
+import socket
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, TypeVar
+
+from vlmplan.metrics import TrialOutcome
+from vlmplan.records import TrialMetrics, TrialRecord
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+KIND, TRIAL, VALID, REASON, CAUSE = (
+    "vlmplan.kind",
+    "vlmplan.trial",
+    "vlmplan.valid",
+    "vlmplan.invalid_reason",
+    "vlmplan.invalid_cause",
+)
+SCENARIO, LABEL, MODEL_LABEL, PLANNER_LABEL = (
+    "vlmplan.scenario",
+    "vlmplan.label",
+    "vlmplan.model_label",
+    "vlmplan.planner_label",
+)
+FIRST_ANSWER, FIRST_FROM, PAIR, PID, HOST = (
+    "vlmplan.first_answer",
+    "vlmplan.first_plan_from",
+    "vlmplan.pair",
+    "vlmplan.pid",
+    "vlmplan.host",
+)
+PARENT = "mlflow.parentRunId"
+
+
+class TrackingError(RuntimeError):
+    """The MLflow store cannot be used (it does not answer, or it went away): the job stops,
+    naming the store; the trial records already written stay on disk."""
+
+
+def resolve_uri(configured: str | None = None, explicit: str | None = None) -> str:
+    """The store: ``explicit`` (a command-line option) if given, else ``MLFLOW_TRACKING_URI``,
+    else ``configured`` (``tracking.uri``, ``model.tracking_uri``), else ``mlflow.db`` in the
+    directory the command runs from (``interfaces.md``: the environment overrides the config)."""
+    return (
+        explicit
+        or os.environ.get("MLFLOW_TRACKING_URI")
+        or configured
+        or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+    )
+
+
+def store_exists(uri: str) -> bool:
+    """False only for a SQLite file that is not there (a server is asked when used)."""
+    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///") :]).exists()
+
+
+# MLflow's own HTTP retries, bounded (its defaults retry for minutes); the user's values win.
+_HTTP_DEFAULTS = {
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "60",
+}
+_TRANSIENT_CODES = ("TEMPORARILY_UNAVAILABLE", "RESOURCE_EXHAUSTED", "REQUEST_LIMIT_EXCEEDED")
+
+
+def sqlite_busy(err: BaseException) -> bool:
+    """A SQLite ``OperationalError`` that says another connection holds the database."""
+    text = str(err).lower()
+    return "locked" in text or "busy" in text
+
+
+def transient(err: BaseException) -> bool:
+    """Known-transient failures only: a locked or busy SQLite store, a server that says it is
+    unavailable or rate-limits, a dropped connection or a time-out of a server mid-sweep."""
+    import sqlite3
+
+    import requests
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    seen: BaseException | None = err
+    for _ in range(8):  # the exception and what caused it
+        if seen is None:
+            return False
+        text = str(seen).lower()
+        if isinstance(seen, (sqlalchemy.exc.OperationalError, sqlite3.OperationalError)):
+            return sqlite_busy(seen)
+        if isinstance(seen, MlflowException) and (
+            seen.error_code in _TRANSIENT_CODES or "database is locked" in text
+        ):
+            return True
+        if isinstance(seen, (requests.exceptions.ConnectionError, requests.exceptions.Timeout)):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
+    """Retry an MLflow call on a known-transient failure, with jittered back-off (at most
+    about 25 s of waiting in all); anything else, or the last failure, raises at once."""
+    for attempt in range(attempts):
+        try:
+            return fn()
+        except Exception as err:
+            if not transient(err) or attempt == attempts - 1:
+                raise
+            delay = min(5.0, 0.05 * 2**attempt) * (0.5 + random.random())
+            log.debug("%s: %s; retrying in %.2f s", what, err, delay)
+            time.sleep(delay)
+    raise AssertionError("unreachable")
+
+
+def check_store(uri: str, timeout_s: float = 5.0) -> None:
+    """Before the first trial: a tracking server must answer within seconds, else
+    :class:`TrackingError` naming it (a SQLite file is checked by opening it)."""
+    for name, value in _HTTP_DEFAULTS.items():
+        os.environ.setdefault(name, value)
+    if not uri.startswith(("http://", "https://")):
+        return
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s).close()
+    except urllib.error.HTTPError:
+        return  # it answered
+    except (urllib.error.URLError, OSError) as err:
+        reason = getattr(err, "reason", err)
+        raise TrackingError(
+            f"the MLflow tracking server at {uri} does not answer ({reason}); start it, or point "
+            "tracking.uri (or MLFLOW_TRACKING_URI) at a store that exists"
+        ) from None
+
+
+@contextlib.contextmanager
+def store_init_lock(uri: str) -> Iterator[None]:
+    """Held while a SQLite store may be created: MLflow's migrations are not concurrent-safe,
+    so processes take turns (a no-op for other stores)."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    with file_lock(Path(uri[len("sqlite:///") :] + ".lock")):
+        yield
+
+
+def search_all_runs(client: Any, experiment_id: str, filter_string: str) -> list:
+    """Every active run of the experiment that matches, page by page, retried on a busy store."""
+    from mlflow.entities import ViewType
+
+    runs: list = []
+    token: str | None = None
+    while True:
+        page = retrying(
+            "search runs",
+            functools.partial(
+                client.search_runs,
+                [experiment_id],
+                filter_string,
+                ViewType.ACTIVE_ONLY,
+                1000,
+                page_token=token,
+            ),
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
+    """A client of the store and the experiment's id (None if there is none), for readers."""
+    from mlflow.tracking import MlflowClient
+
+    with store_init_lock(uri):  # never read a store that another process is creating
+        client = MlflowClient(tracking_uri=uri)
+        experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
+    return client, experiment.experiment_id if experiment is not None else None
+
+
+@contextlib.contextmanager
+def file_lock(path: Path, note: str | None = None, waiting: str | None = None) -> Iterator[None]:
+    """An exclusive lock on ``path`` (created), held by one process at a time; ``note`` is
+    written into the file while held (who holds it), ``waiting`` logged if another does."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if waiting:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                log.warning(waiting, holder)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        if note is not None:
+            handle.seek(0)
+            handle.truncate()
+            handle.write(note)
+            handle.flush()
+        try:
+            yield
+        finally:
+            if note is not None:
+                handle.seek(0)
+                handle.truncate()
+                handle.flush()
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _lock_path(uri: str, experiment: str, key: str) -> Path:
+    if uri.startswith("sqlite:///"):
+        uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
+    digest = hashlib.sha256(f"{uri}|{experiment}|{key}".encode()).hexdigest()[:24]
+    return Path(tempfile.gettempdir()) / "vlmplan-locks" / f"{digest}.lock"
+
+
+def scenario_lock(
+    uri: str, experiment: str, key: str, label: str
+) -> contextlib.AbstractContextManager[None]:
+    """One process at a time runs a scenario of a store (on this machine): a second sweep of it
+    waits, saying which process holds it, then finds the trials done."""
+    return file_lock(
+        _lock_path(uri, experiment, key),
+        note=f"process {os.getpid()} on {socket.gethostname()}",
+        waiting=f"{label}: %s is running this scenario; waiting for it to finish",
+    )
+
+
+def invalid_cause_of(tags: dict[str, str]) -> str:
+    """A trial run's invalid cause ("" when valid); read from the reason for runs recorded
+    before the cause had a tag of its own."""
+    if tags.get(VALID) == "true":
+        return ""
+    cause = tags.get(CAUSE)
+    if cause:
+        return cause
+    reason = tags.get(REASON, "")
+    if reason.startswith("motion stack failure"):
+        return "motion"
+    return "service" if reason.startswith("model service failed") else "internal"
+
+
+# The trial metrics of a trial run, as MLflow metrics: the record's field for each.
+_COUNTS = (
+    "positive_corrections",
+    "possible_positive_corrections",
+    "negative_corrections",
+    "possible_negative_corrections",
+)
+_FLAGS = ("goal_achieved", "task_completed", "final_plan_correct")
+_RECORD_FIELDS = (
+    "generation_failures",
+    "actions_executed",
+    "actions_failed",
+    "prompt_tokens",
+    "completion_tokens",
+    "cost_usd",
+    "cache_hits",
+    "wall_s",
+    "model_s",
+    "motion_s",
+    "render_s",
+    "robot_s",
+)
+
+
+def to_mlflow(record: TrialRecord) -> tuple[dict[str, str], dict[str, float], list[float]]:
+    """A trial record as a trial run: its tags, its metrics, and its per-plan violation counts
+    (the ``violations`` metric, one step per plan). :func:`from_mlflow` reads them back."""
+    first = record.queries[0].response if record.queries else None
+    tags = {
+        KIND: "trial",
+        TRIAL: str(record.trial),
+        VALID: str(record.valid).lower(),
+        REASON: record.invalid_reason,
+        CAUSE: record.invalid_cause,
+        FIRST_FROM: record.first_plan_from[:250],
+        FIRST_ANSWER: hashlib.sha256(first.encode()).hexdigest()[:16] if first else "",
+    }
+    m = record.metrics
+    metrics = {name: float(getattr(m, name)) for name in (*_FLAGS, *_COUNTS)}
+    metrics["queries"] = float(len(record.queries))
+    metrics.update({name: float(getattr(record, name)) for name in _RECORD_FIELDS})
+    ordered = {k: metrics[k] for k in (*_FLAGS, *_COUNTS, "queries", *_RECORD_FIELDS)}
+    return tags, ordered, [float(v) for v in m.violations]
+
+
+def from_mlflow(run: Any) -> TrialOutcome:
+    """What the scenario rates need of a trial run (the inverse of :func:`to_mlflow`)."""
+    m = run.data.metrics
+    tags = run.data.tags
+    flag = {name: bool(m.get(name, 0.0)) for name in _FLAGS}
+    count = {name: int(m.get(name, 0)) for name in _COUNTS}
+    return TrialOutcome(
+        int(tags[TRIAL]),
+        tags.get(VALID) == "true",
+        TrialMetrics(
+            goal_achieved=flag["goal_achieved"],
+            task_completed=flag["task_completed"],
+            final_plan_correct=flag["final_plan_correct"],
+            violations=(),
+            positive_corrections=count["positive_corrections"],
+            possible_positive_corrections=count["possible_positive_corrections"],
+            negative_corrections=count["negative_corrections"],
+            possible_negative_corrections=count["possible_negative_corrections"],
+        ),
+        invalid_cause_of(tags),
+    )
+
+
+def latest_by_trial(runs: list) -> dict[int, Any]:
+    """Trial index -> the latest finished trial run of that initial condition."""
+    out: dict[int, Any] = {}
+    for run in sorted(runs, key=lambda r: (r.info.start_time, r.info.run_id)):
+        out[int(run.data.tags[TRIAL])] = run
+    return out
+
+
+def finished_trial_runs(
+    client: Any, experiment_id: str, scenarios: Iterable[str] | None = None
+) -> dict[str, list]:
+    """Scenario key -> its finished trial runs (optionally of the given keys only); runs
+    recorded without a key are left out."""
+    wanted = set(scenarios) if scenarios is not None else None
+    by_scenario: dict[str, list] = {}
+    for run in search_all_runs(
+        client, experiment_id, f"tags.`{KIND}` = 'trial' and attributes.status = 'FINISHED'"
+    ):
+        key = run.data.tags.get(SCENARIO)
+        if key and (wanted is None or key in wanted):
+            by_scenario.setdefault(key, []).append(run)
+    return by_scenario
+
+
+def trial_records(client: Any, runs: Iterable[Any]) -> Iterator[tuple[Any, TrialRecord]]:
+    """Each run with its ``trial.json``, downloaded and read as a :class:`TrialRecord`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in runs:
+            path = retrying(
+                "download trial record",
+                functools.partial(client.download_artifacts, run.info.run_id, "trial.json", tmp),
+            )
+            yield run, TrialRecord.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
