@@ -91,3 +91,53 @@ def test_a_failing_draw_raises_in_the_caller_and_the_renderer_goes_on(scenes):
     with pytest.raises(Exception, match="camera"):
         shared.render(scenes[0].data, "no_such_camera")
     assert shared.render(scenes[0].data, "front").shape == (240, 320, 3)
+
+
+def test_at_most_two_trials_compute_at_once_and_waits_still_overlap(
+    make_cfg, tmp_path, monkeypatch
+):
+    """Trials give their compute slot up while they wait for the model: six trials whose model
+    answers after 0.5 s overlap their waits (far less than 6 x 0.5 s in all), but never more
+    than two of them run motion at once."""
+    from vlmplan.models.oracle import OracleModel
+    from vlmplan.motion.executor import MotionExecutor
+    from vlmplan.run import run_scenario
+
+    lock = threading.Lock()
+    now, most = [0], [0]
+    execute = MotionExecutor.execute
+
+    def counted(self, *args):
+        with lock:
+            now[0] += 1
+            most[0] = max(most[0], now[0])
+        try:
+            time.sleep(0.02)  # releases the interpreter: without slots all six would be here
+            return execute(self, *args)
+        finally:
+            with lock:
+                now[0] -= 1
+
+    class SlowOracle(OracleModel):
+        def complete(self, query):
+            time.sleep(0.5)
+            return super().complete(query)
+
+    monkeypatch.setattr(MotionExecutor, "execute", counted)
+    walls = {}
+    for workers in (1, 6):
+        cfg = make_cfg(
+            "model=oracle",
+            "planner=ol",
+            "trials=6",
+            f"trial_workers={workers}",
+            "tracking.enabled=false",
+            f"cache.dir={tmp_path / f'cache{workers}'}",
+        )
+        start = time.perf_counter()
+        result = run_scenario(cfg, tmp_path / f"job{workers}", SlowOracle({"id": "oracle"}))
+        walls[workers] = time.perf_counter() - start
+        assert result.metrics.n_valid == 6
+    assert most[0] == 2, most[0]
+    # Six waits of 0.5 s: one after another at one worker, overlapping at six.
+    assert walls[6] < walls[1] - 1.5, walls

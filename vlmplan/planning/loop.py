@@ -3,8 +3,11 @@ start on or off, query budget 2k/N) and open loop, run on one initial condition.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from vlmplan.conditions import initial_condition
@@ -128,7 +131,13 @@ class TrialRunner:
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:
-        """One trial on initial condition ``index``: the record and the PNGs that were sent."""
+        """One trial on initial condition ``index``: the record and the PNGs that were sent.
+        It computes in one of the process's :data:`COMPUTE_SLOTS`, given up while it waits
+        for its model."""
+        with COMPUTE_SLOTS:
+            return self._run(index)
+
+    def _run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:
         start = time.perf_counter()
         self._deadline = time.monotonic() + self.trial_timeout if self.trial_timeout else None
         task, scene, planner = self.task, self.scene, self.planner
@@ -356,16 +365,17 @@ class TrialRunner:
         )
         query = Query(prompts.messages(prompt, views), context, self._deadline)
         reused_from = None
-        if index == 0 and self.first_answers is not None and self.scenario is not None:
-            # Every planner's first plan is the one answer to the open-loop prompt (protocol).
-            reply, reused_from = self.first_answers.answer(
-                answer_key(self.scenario.pair_key, trial, prompt),
-                f"{self.scenario.label} trial {trial:02d} (scenario {self.scenario.key})",
-                lambda: self.model.complete(query),
-            )
-            trace.first_plan_from = reused_from or "fresh"
-        else:
-            reply = self.model.complete(query)
+        with _waiting():  # another trial computes meanwhile
+            if index == 0 and self.first_answers is not None and self.scenario is not None:
+                # Every planner's first plan is the one answer to the open-loop prompt (protocol).
+                reply, reused_from = self.first_answers.answer(
+                    answer_key(self.scenario.pair_key, trial, prompt),
+                    f"{self.scenario.label} trial {trial:02d} (scenario {self.scenario.key})",
+                    lambda: self.model.complete(query),
+                )
+                trace.first_plan_from = reused_from or "fresh"
+            else:
+                reply = self.model.complete(query)
         trace.model_s += reply.latency_s
         trace.notes.extend(f"query {index}: {note}" for note in reply.notes)
         if reply.finish_reason not in (None, "length", *ANSWERED):
@@ -426,6 +436,24 @@ class TrialRunner:
             )
         )
         return plan
+
+
+# Trials of a process that compute at once; the others wait for their model, or for a slot. Two:
+# one runs Python while the other may be in MuJoCo, GL, PNG or SQLite code, which release the
+# interpreter lock. Sixteen trial threads computing together only slowed each other down
+# (docs/performance.md: 16 trials at 16 workers, 19.5 and 21.1 s without, 16.6 and 18.2 s
+# with two slots, 17.6 and 18.8 s with one).
+COMPUTE_SLOTS = threading.BoundedSemaphore(2)
+
+
+@contextlib.contextmanager
+def _waiting() -> Iterator[None]:
+    """Give this thread's compute slot up while it waits for its model."""
+    COMPUTE_SLOTS.release()
+    try:
+        yield
+    finally:
+        COMPUTE_SLOTS.acquire()
 
 
 def _parse(reply: Reply) -> list[Action]:
