@@ -306,7 +306,7 @@ def latency(
     from bench.apiserver import AnswerServer, make_answers
 
     MlflowClient(tracking_uri=f"sqlite:///{tmp / 'empty.db'}").search_experiments()
-    answers = make_answers(["cube_easy"], ["cl_full"], trials)
+    answers = make_answers(["cube_easy"], ["cl_full"], max(trials, 8))
     out: dict[str, list] = {}
     with AnswerServer(answers, delay) as server:
         for r in range(rounds):

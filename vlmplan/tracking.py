@@ -85,20 +85,26 @@ def ui_url(experiment_id: str, base: str = "http://127.0.0.1:5000") -> str:
 
 
 class _Writer:
-    """The thread that records a job's trials in MLflow, in the order they finish.
+    """The threads that record a job's trials in MLflow, as they finish.
 
     A trial thread hands its finished record over and goes on (its files are already on disk):
     with 16 trials finishing together, each waited for the others' records under one lock, and
-    every store call of theirs competed with the trials' own work. A failure of the store is
-    raised in the next trial that finishes and by :meth:`flush`; the trials after it are not
-    recorded (their files stay on disk, and a rerun records them)."""
+    every store call of theirs competed with the trials' own work. One writer: the store's
+    writes are serial anyway (four writers against ``mlflow server`` took twice as long, its
+    SQLite behind it contended). A failure of the store is raised in the next trial that finishes
+    and by :meth:`flush`; the trials after it are not recorded (their files stay on disk, and
+    a rerun records them)."""
 
-    def __init__(self, write: Callable[..., Any]) -> None:
+    def __init__(self, write: Callable[..., Any], threads: int = 1) -> None:
         self._write = write
         self._queue: queue.Queue = queue.Queue()
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._serve, name="mlflow-writer", daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._serve, name="mlflow-writer", daemon=True)
+            for _ in range(threads)
+        ]
+        for thread in self._threads:
+            thread.start()
 
     def _serve(self) -> None:
         while True:
@@ -125,8 +131,10 @@ class _Writer:
             raise self.error
 
     def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join()
+        for _ in self._threads:
+            self._queue.put(None)
+        for thread in self._threads:
+            thread.join()
 
 
 class Tracker:
@@ -327,30 +335,27 @@ class Tracker:
         }
         metrics = [Metric(k, v, now, 0) for k, v in values.items()]
         metrics += [Metric("violations", v, now, step) for step, v in enumerate(violations)]
-        with self._lock:
-            run = retrying(
-                "create trial run",
-                lambda: self.client.create_run(
-                    self.experiment_id, tags=tags, run_name=tags["mlflow.runName"]
+        run = retrying(
+            "create trial run",
+            lambda: self.client.create_run(
+                self.experiment_id, tags=tags, run_name=tags["mlflow.runName"]
+            ),
+        )
+        run_id = run.info.run_id
+        try:
+            retrying(
+                "log trial",
+                lambda: self.client.log_batch(
+                    run_id,
+                    metrics=metrics,
+                    params=[Param(k, v) for k, v in self.params.items()],
                 ),
             )
-            run_id = run.info.run_id
-            try:
-                retrying(
-                    "log trial",
-                    lambda: self.client.log_batch(
-                        run_id,
-                        metrics=metrics,
-                        params=[Param(k, v) for k, v in self.params.items()],
-                    ),
-                )
-                retrying(
-                    "log trial artifacts", lambda: self.client.log_artifacts(run_id, str(files))
-                )
-                retrying("finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED"))
-            except BaseException:
-                retrying("fail trial run", lambda: self.client.set_terminated(run_id, "FAILED"))
-                raise
+            retrying("log trial artifacts", lambda: self.client.log_artifacts(run_id, str(files)))
+            retrying("finish trial run", lambda: self.client.set_terminated(run_id, "FINISHED"))
+        except BaseException:
+            retrying("fail trial run", lambda: self.client.set_terminated(run_id, "FAILED"))
+            raise
         return run_id
 
     def finish_scenario(self, metrics: ScenarioMetrics) -> None:

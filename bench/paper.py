@@ -1,0 +1,113 @@
+"""The paper-scale dry run: 1,200 trials (4 tasks x 6 planners x 50) of a model behind an API,
+against a local server that answers every request after 2 s (bench/apiserver.py), with the
+settings docs/performance.md recommends. Prints one JSON line.
+
+    python bench/paper.py [--trials 50] [--delay 2] [--workers 50] [--launcher joblib]
+
+The answers are the oracle's (made in-process first, not timed), so the trials take the paths
+a planner that answers well would; images are on (views rendered and sent with every query).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PLANNERS = "ol,cl_full,cl_half,cl_short,cl_half_nws,cl_short_nws"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=50)
+    parser.add_argument("--delay", type=float, default=2.0)
+    parser.add_argument("--workers", type=int, default=50, help="trial_workers")
+    parser.add_argument("--launcher", default="joblib", help="hydra/launcher (basic: one process)")
+    parser.add_argument("--answers", type=Path, help="an answers file made before (else made)")
+    parser.add_argument("--keep", type=Path, help="run in this directory and keep it")
+    args = parser.parse_args()
+
+    from bench.apiserver import AnswerServer, make_answers
+    from vlmplan.tasks import task_ids
+
+    tasks = list(task_ids())
+    if args.answers and args.answers.exists():
+        answers = json.loads(args.answers.read_text(encoding="utf-8"))
+    else:
+        answers = make_answers(tasks, PLANNERS.split(","), args.trials)
+        if args.answers:
+            args.answers.write_text(json.dumps(answers), encoding="utf-8")
+    work = args.keep or Path(tempfile.mkdtemp(prefix="vlmplan-paper-"))
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    with AnswerServer(answers, args.delay) as server:
+        command = [
+            sys.executable,
+            "-m",
+            "vlmplan",
+            "-m",
+            "env=glob(*)",
+            f"planner={PLANNERS}",
+            "model=litellm",
+            "model.name=openai/x",
+            f"model.api_base={server.url}/v1",
+            f"trials={args.trials}",
+            f"trial_workers={args.workers}",
+            f"hydra/launcher={args.launcher}",
+            f"cache.dir={work / 'cache'}",
+            f"hydra.sweep.dir={work / 'multirun'}",
+        ]
+        start = time.perf_counter()
+        subprocess.run(
+            command,
+            cwd=work,
+            check=True,
+            env={**os.environ, "OPENAI_API_KEY": "sk-bench"},
+            stdout=subprocess.DEVNULL,
+            stderr=(work / "sweep.log").open("w"),
+        )
+        wall = time.perf_counter() - start
+        requests, unknown = server.requests, server.unknown
+    records = [
+        json.loads(p.read_text(encoding="utf-8"))
+        for p in sorted((work / "multirun").glob("*/trials/*/trial.json"))
+    ]
+    queries = sum(len(r["queries"]) for r in records)
+    model_s = sum(r["model_s"] for r in records)
+    busy_s = sum(r["wall_s"] - r["model_s"] for r in records)
+    print(
+        json.dumps(
+            {
+                "wall_s": wall,
+                "trials": len(records),
+                "valid": sum(r["valid"] for r in records),
+                "task_completed": sum(r["metrics"]["task_completed"] for r in records),
+                "queries": queries,
+                "requests_to_server": requests,
+                "unknown_prompts": unknown,
+                "model_wait_s_sum": model_s,
+                "trial_other_s_sum": busy_s,
+                "trial_wall_median_s": statistics.median(r["wall_s"] for r in records),
+                "render_s_sum": sum(r["render_s"] for r in records),
+                "motion_s_sum": sum(r["motion_s"] for r in records),
+                # One trial at a time, the waits alone would take this long (a lower bound).
+                "serial_waits_s": queries * args.delay,
+                "dir": str(work),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
