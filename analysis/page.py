@@ -128,10 +128,10 @@ def write_page(
     notes: Sequence[str] = (),
 ) -> Path:
     """``out/index.html`` from what the report wrote to ``out``."""
-    from analysis.summary import ENV_ORDER
+    from analysis.summary import envs_in_order
     from vlmplan.records import write_atomic
 
-    envs = [e for e in ENV_ORDER if e in set(summary["env"])]
+    envs = envs_in_order(summary["env"])
     envs += [e for e in summary["env"].drop_duplicates() if e not in envs]
     parts: list[Any] = [
         "<!doctype html><html><head><meta charset='utf-8'>",

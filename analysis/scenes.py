@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.summary import ENV_ORDER
+from analysis.summary import envs_in_order
 from vlmplan.store import store_exists
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,7 @@ def scene_frames(summary: pd.DataFrame, tracking_uri: str, experiment: str) -> l
     client, experiment_id = open_experiment(tracking_uri, experiment)
     if experiment_id is None:
         return []
-    envs = [e for e in ENV_ORDER if e in set(summary["env"])]
+    envs = envs_in_order(summary["env"])
     envs += sorted(set(summary["env"]) - set(envs))
     found = []
     with tempfile.TemporaryDirectory() as tmp:

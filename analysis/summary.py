@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,13 @@ COLUMNS = (
 REQUIRED = ("env", "model", "planner", *RATES, "n_valid")
 
 PLANNER_ORDER = ("OL", "CL-F", "CL-H", "CL-S", "CL-H-NWS", "CL-S-NWS")
-ENV_ORDER = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")
+ENV_ORDER = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")  # the paper's; others follow
+
+
+def envs_in_order(envs: Iterable[str]) -> list[str]:
+    """The task environments in the paper's order, any others after them by name."""
+    known = set(envs)
+    return [e for e in ENV_ORDER if e in known] + sorted(known - set(ENV_ORDER))
 
 
 class SummaryError(ValueError):

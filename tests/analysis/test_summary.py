@@ -140,3 +140,13 @@ def test_summary_of_nothing_says_so(tmp_path):
         env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
     assert run.returncode == 2 and "no MLflow store" in run.stderr
+
+
+def test_a_task_the_paper_does_not_have_keeps_its_place_in_the_report():
+    from analysis.summary import envs_in_order
+
+    assert envs_in_order(["zz_new", "ycb_hard", "cube_easy", "ycb_hard"]) == [
+        "cube_easy",
+        "ycb_hard",
+        "zz_new",
+    ]

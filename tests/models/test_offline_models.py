@@ -18,7 +18,7 @@ def _ol(task):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("release_checks", [False, True])
-@pytest.mark.parametrize("task_id", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+@pytest.mark.parametrize("task_id", task_ids())
 def test_oracle_completes_every_initial_condition(task_id, release_checks):
     """TCR = 1.0 over all 50 conditions, with and without release checks: the benchmark's
     instances are solvable, and the parser, executor and metrics agree with the oracle's own

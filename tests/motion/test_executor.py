@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from vlmplan.motion.executor import MotionExecutor
-from vlmplan.tasks import get_task
+from vlmplan.tasks import get_task, task_ids
 from vlmplan.tasks.sampling import initial_condition
 from vlmplan.tasks.scene import Scene
 
-TASKS = ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"]
+TASKS = task_ids()
 
 
 def _target_receptacle(task, name):

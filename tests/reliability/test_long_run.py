@@ -20,10 +20,10 @@ import pytest
 from tests.conftest import compose_config
 from tests.fakeserver import FakeServer, completion
 from vlmplan.run import run_scenario
-from vlmplan.tasks import get_task
+from vlmplan.tasks import get_task, task_ids
 
 ROOT = Path(__file__).resolve().parents[2]
-TASK_IDS = ("cube_easy", "ycb_easy", "ycb_medium", "ycb_hard")
+TASK_IDS = tuple(task_ids())
 SCENARIOS = ("cube_easy", "ycb_hard", "cube_easy", "ycb_hard")
 
 

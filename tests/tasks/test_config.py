@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ValidationError
@@ -21,7 +23,7 @@ MODELS = [
 ]
 
 
-@pytest.mark.parametrize("task", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+@pytest.mark.parametrize("task", task_ids())
 def test_every_task_composes(task):
     cfg = compose_config([f"env={task}"])
     assert cfg.env.id == task
@@ -29,7 +31,36 @@ def test_every_task_composes(task):
 
 
 def test_registered_tasks_match_config_group():
-    assert task_ids() == sorted(["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+    conf = Path(__file__).resolve().parents[2] / "conf" / "env"
+    assert task_ids() == sorted(p.stem for p in conf.glob("*.yaml"))
+    assert len(task_ids()) >= 4
+
+
+def test_a_new_task_module_is_found_without_listing_it():
+    """A task is its module (plus its config): nothing lists the task modules by hand."""
+    import subprocess
+    import sys
+
+    import vlmplan.tasks
+
+    probe = Path(vlmplan.tasks.__file__).with_name("zz_probe_task.py")
+    probe.write_text(
+        "import dataclasses\n"
+        "from vlmplan.tasks import register_task\n"
+        "from vlmplan.tasks.cube_easy import CUBE_EASY\n"
+        "register_task(dataclasses.replace(CUBE_EASY, id='zz_probe_task'))\n",
+        encoding="utf-8",
+    )
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", "from vlmplan.tasks import task_ids; print(task_ids())"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    finally:
+        probe.unlink()
+    assert "zz_probe_task" in out.stdout and "cube_easy" in out.stdout
 
 
 @pytest.mark.parametrize("planner", PLANNERS)

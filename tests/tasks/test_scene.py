@@ -12,7 +12,7 @@ import pytest
 
 from vlmplan.registry import UnknownIdError
 from vlmplan.render import SceneRenderer
-from vlmplan.tasks import get_task, layout
+from vlmplan.tasks import get_task, layout, task_ids
 from vlmplan.tasks.sampling import (
     N_INITIAL_CONDITIONS,
     TrialIndexError,
@@ -22,7 +22,7 @@ from vlmplan.tasks.sampling import (
 from vlmplan.tasks.scene import Scene, yaw_quat
 from vlmplan.tasks.state_text import STATE_HEADER, domain_description, state_text
 
-TASKS = ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"]
+TASKS = task_ids()
 
 
 @pytest.fixture(scope="module", params=TASKS)

@@ -5,10 +5,11 @@ import sys
 
 import pytest
 
+from vlmplan.tasks import task_ids
 from vlmplan.tasks.show import main
 
 
-@pytest.mark.parametrize("task", ["cube_easy", "ycb_easy", "ycb_medium", "ycb_hard"])
+@pytest.mark.parametrize("task", task_ids())
 def test_show_writes_two_views_and_state(task, tmp_path):
     assert (
         main(

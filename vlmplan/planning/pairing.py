@@ -11,16 +11,19 @@ is not stored (a rerun must ask again).
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
 import logging
 import os
+import random
 import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from vlmplan.models.base import Reply
 from vlmplan.models.cache import connect
@@ -38,6 +41,22 @@ CREATE TABLE IF NOT EXISTS first_answers (
 """
 
 
+def _lock_byte(handle: Any, offset: int) -> None:
+    """Wait for the byte's lock. The kernel refuses a wait it takes for a deadlock (EDEADLK) when
+    two processes each hold a byte the other waits for; with threads they are different trials
+    that each end their ask and release, so it is no deadlock: wait a moment and ask again (the
+    1,200-trial dry run of docs/performance.md met it once: a trial recorded as an internal
+    error)."""
+    while True:
+        try:
+            fcntl.lockf(handle, fcntl.LOCK_EX, 1, offset, os.SEEK_SET)
+            return
+        except OSError as err:
+            if err.errno != errno.EDEADLK:
+                raise
+            time.sleep(random.uniform(0.01, 0.1))
+
+
 def answer_key(pair_key: str, trial: int, prompt: str) -> str:
     """One first answer per task and model (``Scenario.pair_key``), initial condition and
     prompt text (images are left out: renderers differ in their bytes, not in the scene)."""
@@ -52,7 +71,7 @@ class FirstAnswers:
         self.path = Path(directory) / "first_answers.sqlite"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock_file = open(str(self.path) + ".lock", "a+b")  # noqa: SIM115 (held for life)
-        self._threads: dict[str, threading.Lock] = {}
+        self._threads: dict[int, threading.Lock] = {}
         self._threads_lock = threading.Lock()
         with self._locked("schema"), self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
@@ -66,13 +85,14 @@ class FirstAnswers:
 
     @contextlib.contextmanager
     def _locked(self, key: str) -> Iterator[None]:
-        """Held by one thread of one process at a time (POSIX record locks are per process,
-        so threads also take a lock of their own)."""
-        with self._threads_lock:
-            thread_lock = self._threads.setdefault(key, threading.Lock())
+        """Held by one thread of one process at a time. POSIX record locks belong to the
+        process, so threads also take a lock of their own, one per byte offset (two keys on one
+        offset would otherwise share the process's lock, and one's release free the other)."""
         offset = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16) % _LOCK_SLOTS
+        with self._threads_lock:
+            thread_lock = self._threads.setdefault(offset, threading.Lock())
         with thread_lock:
-            fcntl.lockf(self._lock_file, fcntl.LOCK_EX, 1, offset, os.SEEK_SET)
+            _lock_byte(self._lock_file, offset)
             try:
                 yield
             finally:

@@ -1,4 +1,5 @@
-"""robosuite object models for the tasks' objects and receptacles."""
+"""The MJCF of the tasks' objects and receptacles, as robosuite object models (not planner models:
+those are vlmplan.models)."""
 
 from __future__ import annotations
 
