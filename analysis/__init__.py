@@ -1,4 +1,4 @@
 """Analysis of vlmplan's records: the summary (MLflow -> one row per scenario and planner), the
 study's statistics, tables, figures and observations, and the notebooks that rerun them.
 
-``python -m analysis summary | report | observations`` (``interfaces.md``, "Analysis")."""
+``python -m analysis summary | report | observations`` (docs/analysis.md)."""

@@ -1,4 +1,4 @@
-"""``python -m analysis summary | report | observations`` (``interfaces.md``, "Analysis")."""
+"""``python -m analysis summary | report | observations`` (docs/analysis.md)."""
 
 from __future__ import annotations
 

@@ -79,7 +79,11 @@ def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
             except OSError:
                 time.sleep(1)
         shot = tmp_path / "ui.png"
-        text = browse(ui_url(experiment_id, f"http://127.0.0.1:{port}"), shot)
+        row = r"cube_easy/noisy_oracle/OL .{0,30}? ago [\d.]+s 1 1 1 2 0 2"
+        for _ in range(3):  # a loaded machine may dump the DOM before the table's rows fill in
+            text = browse(ui_url(experiment_id, f"http://127.0.0.1:{port}"), shot)
+            if re.search(row, text):
+                break
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -89,7 +93,7 @@ def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
     # of these two-trial runs does), with the values beside the names.
     header = text[text.find("Run Name") :]
     assert re.search(r"Metrics Duration CFP GAR TCR cfp_n n_invalid n_valid", header), header[:300]
-    assert re.search(r"cube_easy/noisy_oracle/OL .{0,30}? ago [\d.]+s 1 1 1 2 0 2", header)
+    assert re.search(row, header), header
     assert shot.stat().st_size > 20_000
 
 

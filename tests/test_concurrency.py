@@ -97,7 +97,7 @@ def test_at_most_two_trials_compute_at_once_and_waits_still_overlap(
     make_cfg, tmp_path, monkeypatch
 ):
     """Trials give their compute slot up while they wait for the model: six trials whose model
-    answers after 0.5 s overlap their waits (far less than 6 x 0.5 s in all), but never more
+    answers after 1 s overlap their waits (far less than 6 x 1 s in all), but never more
     than two of them run motion at once."""
     from vlmplan.models.oracle import OracleModel
     from vlmplan.motion.executor import MotionExecutor
@@ -120,7 +120,7 @@ def test_at_most_two_trials_compute_at_once_and_waits_still_overlap(
 
     class SlowOracle(OracleModel):
         def complete(self, query):
-            time.sleep(0.5)
+            time.sleep(1.0)
             return super().complete(query)
 
     monkeypatch.setattr(MotionExecutor, "execute", counted)
@@ -139,5 +139,5 @@ def test_at_most_two_trials_compute_at_once_and_waits_still_overlap(
         walls[workers] = time.perf_counter() - start
         assert result.metrics.n_valid == 6
     assert most[0] == 2, most[0]
-    # Six waits of 0.5 s: one after another at one worker, overlapping at six.
-    assert walls[6] < walls[1] - 1.5, walls
+    # Six waits of 1 s: one after another at one worker (6 s), overlapping at six (1 s).
+    assert walls[6] < walls[1] - 3.0, walls

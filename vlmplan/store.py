@@ -64,7 +64,7 @@ class TrackingError(RuntimeError):
 def resolve_uri(configured: str | None = None, explicit: str | None = None) -> str:
     """The store: ``explicit`` (a command-line option) if given, else ``MLFLOW_TRACKING_URI``,
     else ``configured`` (``tracking.uri``, ``model.tracking_uri``), else ``mlflow.db`` in the
-    directory the command runs from (``interfaces.md``: the environment overrides the config)."""
+    directory the command runs from (the environment overrides the config)."""
     return (
         explicit
         or os.environ.get("MLFLOW_TRACKING_URI")

@@ -1,5 +1,5 @@
 """MLflow records of a job: one scenario run per Hydra job, one nested trial run per initial
-condition (``interfaces.md``, "MLflow records"); the store itself is ``vlmplan.store``.
+condition (docs/sweeps.md, "MLflow records"); the store itself is ``vlmplan.store``.
 
 Writers in several processes share one store: every write retries on a locked SQLite database
 (or a busy tracking server) with back-off; a job's trials are written by one thread.

@@ -27,10 +27,11 @@ def test_bench_run_prints_one_json_line(tmp_path):
     assert set(result) == {
         "motion_per_action_median_s",
         "render_pair_s",
+        "render_concurrency",
         "startup_s",
         "trial_wall_median_s",
-        "mlflow_records_per_s",
-        "latency_speedup",
+        "mlflow_record",
+        "latency",
     }
     assert set(result["trial_wall_median_s"]) == {
         "ol",
@@ -40,13 +41,21 @@ def test_bench_run_prints_one_json_line(tmp_path):
         "cl_half_nws",
         "cl_short_nws",
     }
-    assert (
-        result["render_pair_s"] > 0
-        and result["startup_s"] > 0
-        and result["mlflow_records_per_s"] > 0
-    )
-    # --quick: 4 trials
-    assert set(result["latency_speedup"]) == {"workers_1_s", "workers_4_s", "speedup"}
+    assert result["render_pair_s"] > 0 and result["startup_s"] > 0
+    assert set(result["render_concurrency"]) == {"1", "4"}  # --quick: 4 threads
+    for store in ("sqlite", "server"):
+        record = result["mlflow_record"][store]
+        assert 0 < record["handover_max_s"] < record["write_per_trial_s"] <= record["all_s"]
+    latency = result["latency"]  # --quick: 4 trials at 1 and 4 workers, and the 8-trial pair
+    assert set(latency) == {
+        "workers_1",
+        "workers_4",
+        "tracking_on_8",
+        "tracking_off_8",
+        "speedup",
+        "tracking_cost_8_s",
+    }
+    assert latency["workers_1"]["wall_s"] > 4 * 0.5  # four 0.5 s waits one after another
 
 
 @pytest.mark.slow

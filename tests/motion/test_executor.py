@@ -220,7 +220,7 @@ def test_candidates_left_by_the_quick_ik_pass_are_tried_when_the_others_fail(mon
     """With a first IK pass too short for most candidates, a pick whose every motion fails
     still tries every candidate that full IK reaches, the late ones solved only after the
     quick ones failed."""
-    from vlmplan.motion import executor as executor_module
+    from vlmplan.motion import approach as approach_module
     from vlmplan.motion.executor import Rejected
 
     task = get_task("cube_easy")
@@ -240,7 +240,7 @@ def test_candidates_left_by_the_quick_ik_pass_are_tried_when_the_others_fail(mon
     # A first pass that solves some candidates but not all of those full IK reaches.
     quick = next(k for k in range(1, 60) if solve(above, seeds, max_iter=k).ok.sum() > 0)
     assert solve(above, seeds, max_iter=quick).ok.sum() < reachable
-    monkeypatch.setattr(executor_module, "QUICK_IK_ITERATIONS", quick)
+    monkeypatch.setattr(approach_module, "QUICK_IK_ITERATIONS", quick)
 
     def recording_seeds(targets, q, **kwargs):  # the quick pass, then the late solve
         events.append("seeds")

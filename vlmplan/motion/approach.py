@@ -1,0 +1,187 @@
+"""The approach search: top-down arm configurations above a grasp or release pose and the
+vertical paths down to it, by batched IK (``MotionExecutor`` mixes it in)."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from vlmplan.motion.gripper import grasp_yaw_candidates
+from vlmplan.motion.kinematics import PandaKinematics, top_down_pose
+from vlmplan.motion.plans import _Candidates, _target_seed, _wrap
+from vlmplan.tasks import layout
+from vlmplan.tasks.scene import Scene
+
+TRAVEL_Z = layout.TABLE_TOP_Z + 0.28  # TCP height for moves between objects
+APPROACH_CLEARANCE = 0.10  # above the grasp or release pose, when TRAVEL_Z is out of reach
+VERTICAL_STEP = 0.05  # m between IK levels of a vertical approach or lift
+VERTICAL_TOL = 0.004  # m the hand may stray from the vertical line between levels
+QUICK_IK_ITERATIONS = 6  # a first IK pass for the above poses (see _above_solutions)...
+QUICK_TURN_EXCESS = 0.5  # rad: ...of the candidates whose turned seed is this near the limits
+
+
+class Approach:
+    """IK candidates for a top-down approach, best first."""
+
+    scene: Scene
+    kin: PandaKinematics
+    _above_z_used: float
+
+    def _grasp_yaws(self, obj: str, obj_yaw: float) -> list[float]:
+        """Closing-axis yaws that grip the object across a side that fits, each with its twin
+        (the hand turned half a turn), so the wrist can take whichever its limits allow."""
+        yaws = []
+        for b in grasp_yaw_candidates(self.scene.task.object(obj), obj_yaw):
+            yaws += [_wrap(b), _wrap(b + math.pi)]
+        return yaws
+
+    def _approach_candidates(self, xyz: np.ndarray, yaws: list[float], q0: np.ndarray):
+        """For each yaw that IK reaches: the vertical path from the grasp pose up to the travel
+        height, as joint waypoints (bottom first), best candidate first."""
+        poses = [top_down_pose(xyz, yaw) for yaw in yaws]
+        return self._vertical_paths(poses, q0, xyz).map(lambda c: (yaws[c[0]], c[1]))
+
+    def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+        """IK above each pose (seeded from q0), then at levels down to the pose every
+        VERTICAL_STEP, all in one batch seeded from the candidate's above solution moved
+        along its vertical (``PandaKinematics.vertical_rates``), so the hand moves on a
+        straight vertical line between the levels."""
+        found, rest = self._above_solutions(low_poses, q0, xyz)
+        top_z = float(self._above_z_used)
+        first = self._levels(low_poses, found, q0, top_z) if found else []
+        if rest is None:
+            return _Candidates(first)
+
+        def more() -> list:
+            self._above_z_used = top_z
+            late = rest()
+            return self._levels(low_poses, late, q0, top_z) if late else []
+
+        return _Candidates(first, more)
+
+    def _levels(self, low_poses, found, q0: np.ndarray, top_z: float) -> list:
+        """The vertical paths of the candidates ``found`` (index, above solution), best first."""
+        targets, seeds, owners = [], [], []
+        along = self.kin.vertical_rates(np.stack([q for _, q in found]))
+        for (i, q_above), rate in zip(found, along, strict=True):
+            pose = low_poses[i]
+            n = max(2, math.ceil((top_z - pose[2, 3]) / VERTICAL_STEP) + 1)
+            for z in np.linspace(pose[2, 3], top_z, n):
+                level = pose.copy()
+                level[2, 3] = z
+                targets.append(level)
+                seeds.append(np.clip(q_above + rate * (z - top_z), self.kin.lower, self.kin.upper))
+                owners.append(i)
+        sol = self.kin.solve(np.stack(targets), np.stack(seeds))
+        owners_arr = np.asarray(owners)
+        out = []
+        for i, _ in found:
+            rows = np.flatnonzero(owners_arr == i)
+            path = self._straighten(sol.q[rows], low_poses[i]) if sol.ok[rows].all() else None
+            if (
+                path is None
+            ):  # a hard case (near the base, a joint at its limit): walk level by level
+                path = self._walk_down(
+                    low_poses[i], sol.q[rows[-1]] if sol.ok[rows[-1]] else seeds[rows[-1]]
+                )
+            if path is not None:
+                out.append((i, path))
+        out.sort(
+            key=lambda c: float(np.abs(c[1][-1] - q0).sum() + np.abs(c[1][0] - c[1][-1]).sum())
+        )
+        return out
+
+    def _walk_down(self, pose: np.ndarray, q_top: np.ndarray) -> np.ndarray | None:
+        """Solve the vertical levels one at a time from the top, each seeded by the one above."""
+        top_z = float(self._above_z_used)
+        n = max(2, math.ceil((top_z - pose[2, 3]) / (VERTICAL_STEP / 2)) + 1)
+        path = [q_top]
+        for z in np.linspace(top_z, pose[2, 3], n)[1:]:
+            level = pose.copy()
+            level[2, 3] = z
+            sol = self.kin.solve(level[None], path[-1][None])
+            if not sol.ok[0]:
+                return None
+            path.append(sol.q[0])
+        return self._straighten(np.stack(path[::-1]), pose)
+
+    def _tcp_xyz(self, qs: np.ndarray) -> np.ndarray:
+        """TCP positions for joint vectors, by MuJoCo's forward kinematics (the arm is restored)."""
+        m, d = self.scene.model, self.scene.data
+        keep = self.scene.arm_q()
+        out = np.empty((len(qs), 3))
+        for k, q in enumerate(qs):
+            self.scene.set_arm(q)
+            mujoco.mj_kinematics(m, d)
+            out[k] = d.site_xpos[self.scene.tcp_site]
+        self.scene.set_arm(keep)
+        return out
+
+    def _straighten(self, path: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
+        """Subdivide pieces whose joint-space midpoint strays from the vertical line through
+        ``pose`` (the Panda is redundant: big joint changes near the base can bow the path)."""
+        for _ in range(5):
+            mids = 0.5 * (path[:-1] + path[1:])
+            stray = np.hypot(*(self._tcp_xyz(mids)[:, :2] - pose[:2, 3]).T)
+            bad = np.flatnonzero(stray > VERTICAL_TOL)
+            if bad.size == 0:
+                return path
+            ends = self._tcp_xyz(path)
+            targets = []
+            for k in bad:
+                level = pose.copy()
+                level[2, 3] = 0.5 * (ends[k, 2] + ends[k + 1, 2])
+                targets.append(level)
+            sol = self.kin.solve(np.stack(targets), mids[bad])
+            if not sol.ok.all():
+                return None
+            path = np.insert(path, bad + 1, sol.q, axis=0)
+        return None
+
+    def _above_solutions(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+        """IK above each pose, at the travel height, or just above the pose where that fails:
+        the solutions found, and where some rows are still unsolved, a function that solves
+        them (``None`` otherwise).
+
+        A first pass gives each row QUICK_IK_ITERATIONS from its turned seed: most candidates
+        converge by then, and the others (often a twin the wrist cannot turn to) would hold the
+        whole batch to the stall limit. Rows whose turned seed lies more than QUICK_TURN_EXCESS
+        beyond a joint limit (a turn the wrist cannot make; 2 of 56 such rows converged in the
+        motion benchmark) are left out of it. The rest are solved only if every quick candidate
+        fails."""
+        heights = (max(TRAVEL_Z, xyz[2] + APPROACH_CLEARANCE), xyz[2] + APPROACH_CLEARANCE)
+        for z in heights:
+            targets = []
+            for pose in low_poses:
+                above = pose.copy()
+                above[2, 3] = z
+                targets.append(above)
+            stacked = np.stack(targets)
+            seeds = self.kin.turned_seeds(stacked, q0, clip=False)
+            turnable = np.flatnonzero(self.kin.beyond_limits(seeds) <= QUICK_TURN_EXCESS)
+            quick = (
+                self.kin.solve(stacked[turnable], seeds[turnable], max_iter=QUICK_IK_ITERATIONS)
+                if turnable.size
+                else None
+            )
+            if quick is not None and quick.ok.any():
+                self._above_z_used = z
+                pending = np.setdiff1d(np.arange(len(low_poses)), turnable[quick.ok])
+
+                def rest(pending=pending, stacked=stacked) -> list[tuple[int, np.ndarray]]:
+                    sol = self.kin.solve(
+                        stacked[pending], self.kin.turned_seeds(stacked[pending], q0)
+                    )
+                    return [(int(i), sol.q[k]) for k, i in enumerate(pending) if sol.ok[k]]
+
+                found = [(int(i), quick.q[k]) for k, i in enumerate(turnable) if quick.ok[k]]
+                return found, (rest if pending.size else None)
+            sol = self.kin.solve_with_restarts(stacked, q0, rng_seed=_target_seed(xyz), turn=True)
+            found = [(i, sol.q[i]) for i in range(len(low_poses)) if sol.ok[i]]
+            if found:
+                self._above_z_used = z
+                return found, None
+        self._above_z_used = heights[-1]
+        return [], None

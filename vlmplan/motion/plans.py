@@ -1,0 +1,118 @@
+"""What the parts of the motion stack pass each other: an action's outcome, a rejection, the
+grip on a held object, a planned motion, candidates best first; and the frame math they share."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from vlmplan.motion.timing import Segment
+
+
+class MotionStackError(RuntimeError):
+    """The simulator or the motion stack failed (not the plan): the trial becomes invalid."""
+
+
+@dataclass(frozen=True)
+class ActionOutcome:
+    """What happened to one action: executed or rejected, and why, in words for the planner."""
+
+    success: bool
+    feedback: str
+    robot_s: float = 0.0  # duration of the executed trajectories
+    motion_s: float = 0.0  # wall time spent planning and checking
+    system_error: bool = False  # the motion stack itself failed: the trial is invalid
+
+
+@dataclass
+class _Grip:
+    """How the held object sits in the hand."""
+
+    obj: str
+    tcp_to_obj: np.ndarray  # 4x4, object pose in the TCP frame
+    half_opening: float
+    suction: bool
+    # The same, in the frame of the TCP's body (for ``MotionExecutor._carry``).
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+
+
+@dataclass
+class _Plan:
+    segments: list[Segment] = field(default_factory=list)
+    # For animations: each segment with what the hand held and how open the fingers were.
+    moves: list[tuple[Segment, _Grip | None, np.ndarray]] = field(default_factory=list)
+
+    @property
+    def duration(self) -> float:
+        return sum(s.duration for s in self.segments)
+
+
+class _Candidates:
+    """Motion candidates best first: ``first``, then, only if asked for after those (they all
+    failed), the ones ``more`` computes."""
+
+    def __init__(self, first: list, more=None, convert=None) -> None:
+        self.first, self._more, self._convert = first, more, convert or (lambda c: c)
+        self._rest: list | None = None if more is not None else []
+
+    def map(self, convert) -> _Candidates:
+        inner = self._convert
+        mapped = _Candidates(self.first, self._more, lambda c: convert(inner(c)))
+        mapped._rest = self._rest
+        return mapped
+
+    def _late(self) -> list:
+        if self._rest is None:
+            assert self._more is not None
+            self._rest = self._more()
+        return self._rest
+
+    def __bool__(self) -> bool:
+        return bool(self.first) or bool(self._late())
+
+    def __iter__(self):
+        for c in self.first:
+            yield self._convert(c)
+        for c in self._late():
+            yield self._convert(c)
+
+
+class Rejected(Exception):
+    """Internal: the action cannot be done; the message is the planner's feedback."""
+
+
+def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, pos
+    return out
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mat_to_quat(rot: np.ndarray) -> np.ndarray:
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, rot.reshape(-1))
+    return quat
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3f}"
+
+
+def _target_seed(xyz: np.ndarray) -> int:
+    """A restart seed derived from the target itself: the same action always restarts alike."""
+    return (
+        int.from_bytes(np.round(np.asarray(xyz, dtype=float), 6).tobytes()[:8], "little")
+        & 0x7FFFFFFF
+    )
