@@ -8,6 +8,7 @@ injection, NaN/inf/1e309, numbers as strings, unknown primitives and objects, wr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -108,9 +109,11 @@ def big_inputs() -> dict[str, str]:
 @pytest.mark.parametrize("name", list(big_inputs()))
 def test_huge_inputs_are_bounded_in_time_and_memory(name):
     text = big_inputs()[name]
+    result = parse_within_budget(text)  # timed without tracemalloc, which slows it tenfold
     tracemalloc.start()
     try:
-        result = parse_within_budget(text)
+        with contextlib.suppress(PlanParseError):
+            parse_plan(text)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
