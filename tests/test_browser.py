@@ -79,7 +79,7 @@ def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
             except OSError:
                 time.sleep(1)
         shot = tmp_path / "ui.png"
-        row = r"cube_easy/noisy_oracle/OL .{0,30}? ago [\d.]+s 1 1 1 2 0 2"
+        row = r"cube_easy/noisy_oracle/OL .{0,30}? ago [\d.]+m?s 1 1 1 2 0 2"  # 480ms or 1.2s
         for _ in range(3):  # a loaded machine may dump the DOM before the table's rows fill in
             text = browse(ui_url(experiment_id, f"http://127.0.0.1:{port}"), shot)
             if re.search(row, text):
