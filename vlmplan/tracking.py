@@ -154,7 +154,6 @@ class Tracker:
         self.cfg = cfg
         self.scenario = scenario
         self.experiment = cfg.tracking.experiment
-        self._lock = threading.Lock()
         name = self.experiment
         # The first use of a SQLite store creates its schema; two processes doing that at once
         # collide (MLflow's migrations are not concurrent-safe), so they take turns.
@@ -366,18 +365,17 @@ class Tracker:
         assert run_id is not None
         now = int(time.time() * 1000)
         values = {k: v for k, v in metrics.as_dict().items() if v is not None}
-        with self._lock:
-            retrying(
-                "log scenario metrics",
-                lambda: self.client.log_batch(
-                    run_id,
-                    metrics=[Metric(k, float(v), now, 0) for k, v in values.items()],
-                ),
-            )
-            retrying(
-                "finish scenario run",
-                lambda: self.client.set_terminated(run_id, "FINISHED"),
-            )
+        retrying(
+            "log scenario metrics",
+            lambda: self.client.log_batch(
+                run_id,
+                metrics=[Metric(k, float(v), now, 0) for k, v in values.items()],
+            ),
+        )
+        retrying(
+            "finish scenario run",
+            lambda: self.client.set_terminated(run_id, "FINISHED"),
+        )
 
     def fail_scenario(self) -> None:
         """The job failed or was stopped: the trials that finished are recorded (unless the
