@@ -30,14 +30,15 @@ def make_answers(tasks: Iterable[str], planners: Iterable[str], trials: int) -> 
     sys.path.insert(0, str(ROOT))
     from omegaconf import OmegaConf
 
-    from vlmplan.models.oracle import OracleModel
+    from vlmplan.models import build_model
+    from vlmplan.models.configs import OracleConfig
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
     from vlmplan.tasks import get_task
 
     answers: dict[str, str] = {}
     for task_id in tasks:
         task = get_task(task_id)
-        model = OracleModel({"id": "oracle"})
+        model = build_model(OracleConfig(id="oracle"), None)
         for name in planners:
             p = OmegaConf.load(ROOT / "conf" / "planner" / f"{name}.yaml")
             spec = PlannerSpec.resolve(name, p.kind, p.horizon, p.warm_start, task.k)

@@ -79,7 +79,8 @@ def startup(tmp: Path) -> float:
 def trial_walls(trials: int) -> dict[str, float]:
     from omegaconf import OmegaConf
 
-    from vlmplan.models.oracle import OracleModel
+    from vlmplan.models import build_model
+    from vlmplan.models.configs import OracleConfig
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
     from vlmplan.tasks import get_task
 
@@ -89,7 +90,7 @@ def trial_walls(trials: int) -> dict[str, float]:
         p = OmegaConf.load(ROOT / "conf" / "planner" / f"{name}.yaml")
         runner = TrialRunner(
             task,
-            OracleModel({"id": "oracle"}),
+            build_model(OracleConfig(id="oracle"), None),
             PlannerSpec.resolve(name, p.kind, p.horizon, p.warm_start, task.k),
         )
         out[name] = statistics.median(runner.run(i)[0].wall_s for i in range(trials))
@@ -98,14 +99,15 @@ def trial_walls(trials: int) -> dict[str, float]:
 
 def _trial(task_id: str = "cube_easy"):
     """One oracle trial's record, its directory of files and the scenario's config."""
-    from vlmplan.models.oracle import OracleModel
+    from vlmplan.models import build_model
+    from vlmplan.models.configs import OracleConfig
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
     from vlmplan.tasks import get_task
 
     task = get_task(task_id)
     runner = TrialRunner(
         task,
-        OracleModel({"id": "oracle"}),
+        build_model(OracleConfig(id="oracle"), None),
         PlannerSpec.resolve("cl_short", "closed_loop", "short", True, task.k),
         scene_views=True,
         storyboard=True,

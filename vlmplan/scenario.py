@@ -36,6 +36,25 @@ MODEL_NOT_MEASURED = (
     "expect_env",
     "expect_planner",
 )
+# The key's model part names these answer-changing fields, with these values where a model's
+# schema has no such field: the fields and defaults of the single model schema the keys were
+# first made with, so a store's scenarios keep their keys as schemas change. A field not listed
+# here enters the key under its own name.
+KEY_MODEL_FIELDS: dict[str, Any] = {
+    "name": None,
+    "api_base": None,
+    "temperature": 0.0,
+    "max_tokens": 4096,
+    "thinking_budget": None,
+    "images": True,
+    "seed": 0,
+    "swap_prob": 0.0,
+    "jitter": 0.0,
+    "malformed_prob": 0.0,
+    "anchor_prob": 0.0,
+    "model_path": None,
+    "source": None,
+}
 # Models whose id says nothing about what answers: labelled by their model string.
 GENERIC_MODELS = ("litellm",)
 HORIZON_LETTERS = {"full": "F", "half": "H", "short": "S"}
@@ -72,15 +91,20 @@ def _measured_model(model: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in model.items() if k not in MODEL_NOT_MEASURED and k != "_target_"}
 
 
-def _preset(model_id: str) -> dict[str, Any]:
-    """The model preset's values (``conf/model/<id>.yaml`` over the schema's defaults)."""
-    from vlmplan.config import ModelConfig
+def _preset(model_id: str, target: str | None) -> dict[str, Any]:
+    """The model preset's values: ``conf/model/<id>.yaml`` over the defaults of the schema
+    whose ``_target_`` built the model."""
+    from vlmplan.models.configs import SCHEMAS
 
-    schema = OmegaConf.structured(ModelConfig)
+    schema = next((s for s in SCHEMAS.values() if s._target_ == target), None)
+    merged = OmegaConf.structured(schema) if schema is not None else OmegaConf.create()
     path = CONF_DIR / "model" / f"{model_id}.yaml"
     if path.exists():
-        schema = OmegaConf.merge(schema, OmegaConf.load(path))
-    data = OmegaConf.to_container(schema, resolve=False, throw_on_missing=False)
+        preset = OmegaConf.load(path)
+        assert isinstance(preset, DictConfig)
+        preset.pop("defaults", None)
+        merged = OmegaConf.merge(merged, preset)
+    data = OmegaConf.to_container(merged, resolve=False, throw_on_missing=False)
     assert isinstance(data, dict)
     return {str(k): v for k, v in data.items()}
 
@@ -91,7 +115,7 @@ def model_label(model: dict[str, Any]) -> str:
     model_id = str(model["id"])
     generic = model_id in GENERIC_MODELS and model.get("name")
     base = str(model["name"]) if generic else model_id
-    preset = _preset(model_id)
+    preset = _preset(model_id, model.get("_target_"))
     changed = sorted(
         f"{k}={v}"
         for k, v in _measured_model(model).items()
@@ -111,7 +135,7 @@ def scenario_of(cfg: DictConfig) -> Scenario:
     assert isinstance(data, dict)
     for key in NOT_MEASURED:
         data.pop(key, None)
-    model = _measured_model(dict(data.pop("model")))
+    model = {**KEY_MODEL_FIELDS, **_measured_model(dict(data.pop("model")))}
     planner = dict(data.pop("planner"))
     kind = planner["kind"]
     closed = kind == "closed_loop"

@@ -1,5 +1,7 @@
+defaults:
+  - litellm_schema
+  - _self_
 id: gemini-2.5-flash
-_target_: vlmplan.models.llm.LiteLLMModel
 name: gemini/gemini-2.5-flash
 api_key_env: GEMINI_API_KEY
 # Gemini 2.5 thinks before it answers, and its thinking counts against max_tokens: a fixed

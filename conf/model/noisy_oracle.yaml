@@ -1,6 +1,8 @@
 # The oracle with seeded, synthetic mistakes (not a language model): exercises recovery.
+defaults:
+  - noisy_oracle_schema
+  - _self_
 id: noisy_oracle
-_target_: vlmplan.models.oracle.NoisyOracleModel
 seed: 0
 swap_prob: 0.25      # per plan: swap two objects' order
 jitter: 0.05         # per place: chance of moving the target by up to 8 cm

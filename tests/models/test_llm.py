@@ -12,8 +12,7 @@ from tests.conftest import compose_config
 from tests.fakeserver import FakeServer, Truncated, completion
 from vlmplan.models import build_model
 from vlmplan.models.base import ModelConfigError, ModelFatalError, ModelServiceError, Query
-from vlmplan.models.llm import LiteLLMModel
-from vlmplan.models.oracle import OracleModel
+from vlmplan.models.configs import LiteLLMConfig, OracleConfig
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
 from vlmplan.planning.prompts import messages
 from vlmplan.render import Views
@@ -78,7 +77,7 @@ def test_missing_key_is_an_error_naming_the_variable(monkeypatch):
 def canned_plan():
     """A feasible plan for cube_easy's condition 0, as a model would answer (from the oracle)."""
     task = get_task("cube_easy")
-    oracle = OracleModel({"id": "oracle"})
+    oracle = build_model(OracleConfig(id="oracle"), None)
     runner = TrialRunner(
         task, oracle, PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
     )
@@ -88,16 +87,18 @@ def canned_plan():
 
 
 def _model(url, cache_dir, **extra):
-    return LiteLLMModel(
-        {
-            "id": "local",
-            "name": "openai/test-model",
-            "api_base": url + "/v1",
-            "num_retries": 2,
-            "timeout": 10,
-            "backoff_base_s": 0.01,
-            **extra,
-        },
+    return build_model(
+        LiteLLMConfig(
+            **{
+                "id": "local",
+                "name": "openai/test-model",
+                "api_base": url + "/v1",
+                "num_retries": 2,
+                "timeout": 10,
+                "backoff_base_s": 0.01,
+                **extra,
+            }
+        ),
         cache_dir=str(cache_dir),
     )
 

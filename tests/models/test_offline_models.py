@@ -6,7 +6,8 @@ import importlib.util
 
 import pytest
 
-from vlmplan.models.oracle import NoisyOracleModel, OracleModel
+from vlmplan.models import build_model
+from vlmplan.models.configs import NoisyOracleConfig, OracleConfig, SmolLM2Config
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
 from vlmplan.tasks import get_task, task_ids
 from vlmplan.tasks.sampling import N_INITIAL_CONDITIONS
@@ -25,7 +26,7 @@ def test_oracle_completes_every_initial_condition(task_id, release_checks):
     simulation."""
     task = get_task(task_id)
     runner = TrialRunner(
-        task, OracleModel({"id": "oracle"}), _ol(task), release_checks=release_checks
+        task, build_model(OracleConfig(id="oracle"), None), _ol(task), release_checks=release_checks
     )
     failed = []
     for index in range(N_INITIAL_CONDITIONS):
@@ -40,7 +41,9 @@ def test_oracle_completes_every_initial_condition(task_id, release_checks):
 def test_oracle_completes_a_few_conditions_fast():
     for task_id in task_ids():
         task = get_task(task_id)
-        record, _ = TrialRunner(task, OracleModel({"id": "oracle"}), _ol(task)).run(5)
+        record, _ = TrialRunner(task, build_model(OracleConfig(id="oracle"), None), _ol(task)).run(
+            5
+        )
         assert record.metrics.task_completed and record.metrics.violations == (0,)
 
 
@@ -56,7 +59,7 @@ NOISY = {
 
 def _noisy_trials(seed):
     task = get_task("ycb_medium")
-    model = NoisyOracleModel(dict(NOISY, seed=seed))
+    model = build_model(NoisyOracleConfig(**dict(NOISY, seed=seed)), None)
     runner = TrialRunner(
         task, model, PlannerSpec.resolve("cl_short", "closed_loop", "short", True, task.k), 96, 72
     )
@@ -85,10 +88,9 @@ def test_noisy_oracle_is_deterministic_for_a_seed_and_makes_mistakes():
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("transformers") is None, reason="needs `make local`")
 def test_smollm2_produces_a_valid_recorded_trial():
-    from vlmplan.models.local import SmolLM2Model
 
     task = get_task("cube_easy")
-    model = SmolLM2Model({"id": "smollm2", "max_tokens": 96})
+    model = build_model(SmolLM2Config(id="smollm2", max_tokens=96), None)
     model.check_ready()
     record, images = TrialRunner(task, model, _ol(task)).run(0)
     assert record.valid and len(record.queries) == 1

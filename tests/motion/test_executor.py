@@ -306,11 +306,14 @@ def test_release_checks_decide_whether_a_settled_object_that_moved_fails_the_pla
 
 
 def test_a_trial_runs_with_the_configured_release_mode():
-    from vlmplan.models.oracle import OracleModel
+    from vlmplan.models import build_model
+    from vlmplan.models.configs import OracleConfig
     from vlmplan.planning.loop import PlannerSpec, TrialRunner
 
     task = get_task("cube_easy")
     spec = PlannerSpec.resolve("ol", "open_loop", "full", False, task.k)
     for checks in (False, True):
-        runner = TrialRunner(task, OracleModel({"id": "oracle"}), spec, release_checks=checks)
+        runner = TrialRunner(
+            task, build_model(OracleConfig(id="oracle"), None), spec, release_checks=checks
+        )
         assert runner.executor.release_checks is checks

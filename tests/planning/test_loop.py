@@ -6,8 +6,9 @@ import json
 
 import pytest
 
+from vlmplan.models import build_model
 from vlmplan.models.base import ModelServiceError, Query, Reply
-from vlmplan.models.oracle import OracleModel
+from vlmplan.models.configs import OracleConfig
 from vlmplan.parsing import Action, render_plan
 from vlmplan.planning import prompts
 from vlmplan.planning.loop import PlannerSpec, TrialRunner
@@ -42,7 +43,7 @@ class Scripted:
 
 @pytest.fixture(scope="module")
 def oracle():
-    return OracleModel({"id": "oracle"})
+    return build_model(OracleConfig(id="oracle"), None)
 
 
 def oracle_answer(oracle):

@@ -17,8 +17,10 @@ import pytest
 
 from tests.fakeserver import FakeServer, Trickle, completion
 from vlmplan.credentials import load_env_file, redact, register_secret
+from vlmplan.models import build_model
 from vlmplan.models.base import ModelServiceError, Query
-from vlmplan.models.llm import LiteLLMModel, import_litellm
+from vlmplan.models.configs import LiteLLMConfig
+from vlmplan.models.llm import import_litellm
 from vlmplan.planning.prompts import messages
 
 KEY = "vk-Zq8X2mLr4TnW7pYc9BvK3sDh6FgJ"  # a key in a variable whose name says nothing
@@ -26,9 +28,9 @@ PLAN = json.dumps({"Full Plan": ["pick(['red_box'], {})"]})
 
 
 def _model(url, **extra):
-    return LiteLLMModel(
-        {"id": "local", "name": "openai/test-model", "api_base": url + "/v1", "num_retries": 0,
-         "timeout": 10, "backoff_base_s": 0.01, **extra},
+    return build_model(
+        LiteLLMConfig(**{"id": "local", "name": "openai/test-model", "api_base": url + "/v1",
+                         "num_retries": 0, "timeout": 10, "backoff_base_s": 0.01, **extra}),
         cache_dir=None,
     )  # fmt: skip
 

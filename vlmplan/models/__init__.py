@@ -1,15 +1,13 @@
 """Planner models: language models through litellm, a local small LLM, and scripted oracles.
 
-Each model class is named by ``_target_`` in its ``conf/model/*.yaml`` and built from that
-config by :func:`build_model`; there is no ladder of model names here.
+Each model family has a config schema (``vlmplan.models.configs``) whose ``_target_`` names
+its class; :func:`build_model` instantiates it from the composed config, so there is no ladder
+of model names here. Caching is a wrapper any model can have (``vlmplan.models.cache``).
 """
 
 from __future__ import annotations
 
-from typing import Any
-
-from hydra.utils import get_class
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from vlmplan.models.base import (
     ModelConfigError,
@@ -20,18 +18,27 @@ from vlmplan.models.base import (
     Query,
     Reply,
 )
+from vlmplan.models.configs import ModelSchema
 
 
-def build_model(cfg: DictConfig, cache_dir: str | None, **extra: Any) -> PlannerModel:
-    """Build the model that ``cfg._target_`` names, from the model's own config values."""
+def build_model(cfg: DictConfig | ModelSchema, cache_dir: str | None) -> PlannerModel:
+    """Build the model its config's ``_target_`` names (``hydra.utils.instantiate``); with a
+    cache directory, a model that can answer from the response cache gets it."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
     try:
-        cls = get_class(cfg._target_)
-    except Exception as err:
-        raise ModelConfigError(f"model.{cfg.id}: cannot load {cfg._target_}: {err}") from err
-    options = OmegaConf.to_container(cfg, resolve=True)
-    assert isinstance(options, dict)
-    options.pop("_target_", None)
-    return cls(options, cache_dir=cache_dir, **extra)
+        model = instantiate(cfg, _convert_="all")
+    except InstantiationException as err:
+        cause = err.__cause__
+        if isinstance(cause, ModelConfigError):
+            raise cause from None
+        raise ModelConfigError(f"model.{cfg.id}: cannot build {cfg._target_}: {err}") from err
+    if cache_dir:
+        from vlmplan.models.cache import ResponseCache, with_cache
+
+        model = with_cache(model, ResponseCache(cache_dir))
+    return model
 
 
 __all__ = [

@@ -2,7 +2,7 @@
 
 Keyed by the model string, the endpoint and the full request, images included (sha256 of the
 canonical JSON). Used only at temperature 0, where a response is a function of the request.
-This is what makes every closed-loop planner start from open loop's very response.
+:class:`CachedModel` puts it in front of any model that keys its queries (``cache_key``).
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
+from vlmplan.models.base import PlannerModel, Query, Reply
 from vlmplan.store import file_lock, sqlite_busy
 
 log = logging.getLogger(__name__)
@@ -97,3 +98,68 @@ class ResponseCache:
 
     def __len__(self) -> int:
         return int(self._run(lambda db: db.execute("SELECT COUNT(*) FROM responses").fetchone()[0]))
+
+
+class CacheableModel(PlannerModel, Protocol):
+    def cache_key(self, query: Query) -> str | None:
+        """The key under which this query's answer may be kept; None: never from the cache
+        (a sampled answer, say)."""
+
+
+class CachedModel:
+    """A model whose answer to a request is a function of the request, answered from the
+    response cache when the same request was answered before (by any process of the sweep).
+    The reply says ``cache_hit``, with the recorded tokens, no cost and no latency; an empty
+    reply is never kept."""
+
+    def __init__(self, model: CacheableModel, store: ResponseCache) -> None:
+        self.model = model
+        self.store = store
+        self.id = model.id
+        self.takes_images = model.takes_images
+
+    def check_ready(self) -> None:
+        self.model.check_ready()
+
+    def describe(self) -> dict[str, str]:
+        return self.model.describe()
+
+    def complete(self, query: Query) -> Reply:
+        key = self.model.cache_key(query)
+        if key is None:
+            return self.model.complete(query)
+        hit = self.store.get(key)
+        if hit is not None:
+            return Reply(
+                hit["text"],
+                hit.get("prompt_tokens", 0),
+                hit.get("completion_tokens", 0),
+                0.0,
+                True,
+                0.0,
+                finish_reason=hit.get("finish_reason"),
+            )
+        reply = self.model.complete(query)
+        if reply.text:
+            self.store.put(
+                key,
+                self.describe()["model_string"],
+                {
+                    "text": reply.text,
+                    "prompt_tokens": reply.prompt_tokens,
+                    "completion_tokens": reply.completion_tokens,
+                    "cost_usd": reply.cost_usd,
+                    "finish_reason": reply.finish_reason,
+                },
+            )
+        return reply
+
+
+def with_cache(model: PlannerModel, store: ResponseCache) -> PlannerModel:
+    """The model with the response cache where it can use one: answers of a model that keys
+    its queries come from the cache; a model that memoizes its own work shares it there."""
+    if callable(getattr(model, "keep_plans_in", None)):
+        model.keep_plans_in(store)  # type: ignore[attr-defined]
+    if callable(getattr(model, "cache_key", None)):
+        return CachedModel(model, store)  # type: ignore[arg-type]
+    return model

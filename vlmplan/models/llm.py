@@ -32,11 +32,10 @@ from vlmplan.models.base import (
     Query,
     Reply,
 )
-from vlmplan.models.cache import ResponseCache, request_key
+from vlmplan.models.cache import request_key
 
 log = logging.getLogger(__name__)
 _import_lock = threading.Lock()
-BACKOFF_BASE_S = 1.0
 BACKOFF_MAX_S = 30.0
 MAX_TOKENS = 10_000_000  # more tokens in one request is not a count, it is a fault
 MAX_COST_USD = 100.0  # likewise for the price of one request
@@ -56,29 +55,47 @@ def import_litellm():
 class LiteLLMModel:
     """One litellm model string (``provider/model``), optionally at ``api_base``."""
 
-    def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
-        self.id = options["id"]
-        self.name = options.get("name")
+    def __init__(
+        self,
+        *,
+        id: str,
+        trial_timeout: float,
+        name: str | None,
+        api_base: str | None,
+        api_key_env: str | None,
+        timeout: float,
+        num_retries: int,
+        backoff_base_s: float,
+        retry_budget_s: float,
+        retry_after_max_s: float,
+        price_per_mtok: list[float] | None,
+        temperature: float,
+        max_tokens: int,
+        thinking_budget: int | None,
+        images: bool,
+    ) -> None:
+        """The fields of :class:`~vlmplan.models.configs.LiteLLMConfig`, which holds their
+        defaults."""
+        self.id = id
+        self.trial_timeout = float(trial_timeout)
+        self.name = name
         if not self.name:
             raise ModelConfigError(f"model={self.id} needs model.name=<litellm model string>")
-        self.api_base = options.get("api_base")
-        self.api_key_env = options.get("api_key_env")
+        self.api_base = api_base
+        self.api_key_env = api_key_env
         if self.api_key_env:  # its value is a key whatever the variable's name: never written
             register_secret(os.environ.get(self.api_key_env))
-        self.timeout = float(options.get("timeout", 120.0))
-        self.num_retries = int(options.get("num_retries", 4))
-        self.temperature = float(options.get("temperature", 0.0))
-        self.max_tokens = int(options.get("max_tokens", 4096))
-        budget = options.get("thinking_budget")
-        self.thinking_budget = int(budget) if budget is not None else None
-        self.takes_images = bool(options.get("images", True))
-        self.cache = ResponseCache(cache_dir) if cache_dir and self.temperature == 0.0 else None
-        self.backoff_base_s = float(options.get("backoff_base_s", BACKOFF_BASE_S))
-        self.retry_budget_s = float(options.get("retry_budget_s", 300.0))
-        self.retry_after_max_s = float(options.get("retry_after_max_s", 120.0))
-        prices = options.get("price_per_mtok")
+        self.timeout = float(timeout)
+        self.num_retries = int(num_retries)
+        self.temperature = float(temperature)
+        self.max_tokens = int(max_tokens)
+        self.thinking_budget = int(thinking_budget) if thinking_budget is not None else None
+        self.takes_images = bool(images)
+        self.backoff_base_s = float(backoff_base_s)
+        self.retry_budget_s = float(retry_budget_s)
+        self.retry_after_max_s = float(retry_after_max_s)
         self.price_per_mtok: tuple[float, float] | None = (
-            (float(prices[0]), float(prices[1])) if prices else None
+            (float(price_per_mtok[0]), float(price_per_mtok[1])) if price_per_mtok else None
         )
 
     def check_ready(self) -> None:
@@ -102,37 +119,15 @@ class LiteLLMModel:
             request["thinking"] = {"type": "enabled", "budget_tokens": self.thinking_budget}
         return request
 
+    def cache_key(self, query: Query) -> str | None:
+        """At temperature 0 an answer is a function of the request: keyed by the model string,
+        the endpoint and the whole request, images included."""
+        if self.temperature != 0.0:
+            return None
+        return request_key(str(self.name), self.api_base, self._request(query))
+
     def complete(self, query: Query) -> Reply:
-        request = self._request(query)
-        key = (
-            request_key(str(self.name), self.api_base, request) if self.cache is not None else None
-        )
-        if self.cache is not None and key is not None:
-            hit = self.cache.get(key)
-            if hit is not None:
-                return Reply(
-                    hit["text"],
-                    hit.get("prompt_tokens", 0),
-                    hit.get("completion_tokens", 0),
-                    0.0,
-                    True,
-                    0.0,
-                    finish_reason=hit.get("finish_reason"),
-                )
-        reply = self._call(request, query.deadline)
-        if self.cache is not None and key is not None and reply.text:  # never an empty reply
-            self.cache.put(
-                key,
-                str(self.name),
-                {
-                    "text": reply.text,
-                    "prompt_tokens": reply.prompt_tokens,
-                    "completion_tokens": reply.completion_tokens,
-                    "cost_usd": reply.cost_usd,
-                    "finish_reason": reply.finish_reason,
-                },
-            )
-        return reply
+        return self._call(self._request(query), query.deadline)
 
     @property
     def endpoint(self) -> str:

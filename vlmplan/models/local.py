@@ -9,7 +9,6 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 from vlmplan.models.base import ModelConfigError, Query, Reply, message_text
 
@@ -47,10 +46,22 @@ def _load(path: str):
 class SmolLM2Model:
     takes_images = False
 
-    def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
-        self.id = options.get("id", "smollm2")
-        self.path = options.get("model_path")
-        self.max_new_tokens = int(options.get("max_tokens", 512))
+    def __init__(
+        self,
+        *,
+        id: str,
+        trial_timeout: float,
+        model_path: str | None,
+        max_tokens: int,
+        images: bool,
+    ) -> None:
+        """The fields of :class:`~vlmplan.models.configs.SmolLM2Config`."""
+        if images:
+            raise ModelConfigError(f"model={id} is text only: model.images must be false")
+        self.id = id
+        self.trial_timeout = float(trial_timeout)
+        self.path = model_path
+        self.max_new_tokens = int(max_tokens)
 
     def check_ready(self) -> None:
         path = Path(self.path) if self.path else shipped_gguf()

@@ -8,7 +8,6 @@ import hashlib
 import random
 import threading
 import time
-from typing import Any
 
 import vlmplan
 from vlmplan.models.base import Query, Reply
@@ -24,13 +23,10 @@ class OracleModel:
 
     takes_images = False
 
-    def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
-        self.id = options.get("id", "oracle")
-        self.options = options
-        # Plans persist in the response cache, shared by a sweep's processes: the six planners
-        # of a scenario start from the same states, and a plan is a function of the state and of
-        # this code (hence the commit in the key).
-        self._disk = ResponseCache(cache_dir) if cache_dir else None
+    def __init__(self, *, id: str, trial_timeout: float) -> None:
+        self.id = id
+        self.trial_timeout = float(trial_timeout)
+        self._disk: ResponseCache | None = None
         self._code = code_version() + "/" + vlmplan.__version__
         self._local = threading.local()  # each trial thread plans on its own scratch scene
         self._plans: dict[bytes, tuple[Action, ...]] = {}
@@ -38,6 +34,14 @@ class OracleModel:
 
     def check_ready(self) -> None:
         return None
+
+    def keep_plans_in(self, store: ResponseCache) -> None:
+        """Searched plans persist in the response cache, shared by a sweep's processes: the six
+        planners of a scenario start from the same states, and a plan is a function of the state
+        and of this code (hence the commit in the key). This memoizes the search, plans through
+        states no query has reached yet included: the reply to a known state says so, which a
+        response cache in front of the oracle could not."""
+        self._disk = store
 
     def _disk_key(self, key: bytes) -> str:
         return "oracle/" + self._code + "/" + key.hex()
@@ -106,34 +110,51 @@ class NoisyOracleModel(OracleModel):
 
     takes_images = True
 
+    def __init__(
+        self,
+        *,
+        id: str,
+        trial_timeout: float,
+        seed: int,
+        swap_prob: float,
+        jitter: float,
+        malformed_prob: float,
+        anchor_prob: float,
+    ) -> None:
+        """The fields of :class:`~vlmplan.models.configs.NoisyOracleConfig`."""
+        super().__init__(id=id, trial_timeout=trial_timeout)
+        self.seed = int(seed)
+        self.swap_prob = float(swap_prob)
+        self.jitter = float(jitter)
+        self.malformed_prob = float(malformed_prob)
+        self.anchor_prob = float(anchor_prob)
+
     def describe(self) -> dict[str, str]:
         return {
-            "model_string": f"vlmplan/{self.id}(seed={self.options.get('seed', 0)})",
+            "model_string": f"vlmplan/{self.id}(seed={self.seed})",
             "endpoint": "local (scripted)",
         }
 
     def complete(self, query: Query) -> Reply:
         start = time.perf_counter()
         ctx = query.context
-        o = self.options
-        rng = random.Random(f"{o.get('seed', 0)}/{ctx.task.id}/{ctx.trial}/{ctx.query_index}")
-        if rng.random() < float(o.get("malformed_prob", 0.0)):
+        rng = random.Random(f"{self.seed}/{ctx.task.id}/{ctx.trial}/{ctx.query_index}")
+        if rng.random() < self.malformed_prob:
             text = '{"Reasoning": "I will pick the objects one by one", "Full Plan": [pick(red), place(red, 0.1, 0.2)'
             return Reply(text, latency_s=time.perf_counter() - start)
         noise = []
-        if ctx.previous_plan and rng.random() < float(o.get("anchor_prob", 0.0)):
+        if ctx.previous_plan and rng.random() < self.anchor_prob:
             actions = list(ctx.previous_plan)[_executed_count(ctx) :]
             noise.append("anchored on the previous plan")
         else:
             actions, _ = self.plan(query)
             actions = list(actions)
-        if rng.random() < float(o.get("swap_prob", 0.0)):
+        if rng.random() < self.swap_prob:
             actions = _swap_two_objects(actions, rng)
             noise.append("swapped two objects")
-        jitter = float(o.get("jitter", 0.0))
         out = []
         for a in actions:
-            if a.name == "place" and rng.random() < jitter:
+            if a.name == "place" and rng.random() < self.jitter:
                 p = dict(a.params)
                 p["x"] = round(p["x"] + rng.uniform(-0.08, 0.08), 3)
                 p["y"] = round(p["y"] + rng.uniform(-0.08, 0.08), 3)

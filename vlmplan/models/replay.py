@@ -8,7 +8,6 @@ It re-scores old runs after a fix, and checks that a result reproduces on anothe
 from __future__ import annotations
 
 import threading
-from typing import Any
 
 from vlmplan.models.base import ModelConfigError, ModelServiceError, Query, Reply
 from vlmplan.records import TrialRecord
@@ -16,11 +15,22 @@ from vlmplan.store import KIND, PARENT, resolve_uri, search_all_runs, trial_reco
 
 
 class ReplayModel:
-    def __init__(self, options: dict[str, Any], cache_dir: str | None = None) -> None:
-        self.id = options.get("id", "replay")
-        self.source = options.get("source")
-        self.uri = resolve_uri(options.get("tracking_uri"))
-        self.expect = {"env": options.get("expect_env"), "planner": options.get("expect_planner")}
+    def __init__(
+        self,
+        *,
+        id: str,
+        trial_timeout: float,
+        source: str | None,
+        tracking_uri: str | None,
+        expect_env: str | None,
+        expect_planner: str | None,
+    ) -> None:
+        """The fields of :class:`~vlmplan.models.configs.ReplayConfig`."""
+        self.id = id
+        self.trial_timeout = float(trial_timeout)
+        self.source = source
+        self.uri = resolve_uri(tracking_uri)
+        self.expect = {"env": expect_env, "planner": expect_planner}
         self.takes_images = False
         self.recorded: dict[int, TrialRecord] = {}
         self.source_params: dict[str, str] = {}

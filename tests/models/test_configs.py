@@ -1,0 +1,149 @@
+"""Each model family's schema: presets compose over it, a key it lacks fails at composition,
+instantiate builds the model, caching is a wrapper; scenario keys did not move with schemas."""
+
+from __future__ import annotations
+
+import pytest
+from hydra.errors import ConfigCompositionException
+
+from tests.conftest import compose_config
+from vlmplan.models import build_model
+from vlmplan.models.base import ModelConfigError, Query, Reply
+from vlmplan.models.cache import CachedModel, ResponseCache
+from vlmplan.models.configs import SCHEMAS, OracleConfig
+from vlmplan.scenario import CONF_DIR, scenario_of
+
+PRESETS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+
+# (overrides, scenario key, pair key) as the single all-models schema gave them (commit
+# 20a8b2a): a store's scenarios keep their keys across the change of schemas.
+KEYS_BEFORE = [
+    (["model=oracle"], "2b692f3465d36f35", "9b674a0742f70941"),
+    (["model=noisy_oracle"], "a434e170426d744a", "c4d36dfd1d187358"),
+    (
+        ["model=noisy_oracle", "model.swap_prob=0.5", "planner=ol"],
+        "f2c0bc85cf89485a",
+        "4e96fc6a6cf563ab",
+    ),
+    (["model=gpt-4.1-mini"], "4151f2bf7edb1d2a", "c8a33b73356e106f"),
+    (["model=gemini-2.5-flash", "planner=cl_full"], "3e5d0ca6f8db1bf5", "b3cd3e850f082089"),
+    (["model=llama-4-maverick", "env=ycb_hard"], "08da2264fe89d98f", "268069b7432aa773"),
+    (
+        [
+            "model=litellm",
+            "model.name=openai/x",
+            "model.api_base=http://127.0.0.1:9/v1",
+            "model.timeout=5",
+        ],
+        "76407c9455c1f996",
+        "cd0340ad75a96a6b",
+    ),
+    (["model=smollm2"], "8ed0ffaf7a427c0b", "4d57f837b6291a72"),
+    (["model=smollm2", "model.max_tokens=96"], "9643493c9cd7a317", "9f37efedc5742dc3"),
+    (["model=replay", "model.source=abc"], "dbc9919f82d14651", "d1101bdd5558a054"),
+    (
+        ["model=gpt-4.1-mini", "model.temperature=0.7", "planner=cl_half_nws"],
+        "f8a2f520a20a7c8f",
+        "1ccf507f0ce731b5",
+    ),
+]
+
+
+@pytest.mark.parametrize(("overrides", "key", "pair_key"), KEYS_BEFORE)
+def test_scenario_keys_are_those_of_the_single_schema(overrides, key, pair_key):
+    scenario = scenario_of(compose_config(overrides))
+    assert (scenario.key, scenario.pair_key) == (key, pair_key)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_names_its_schema_and_builds(preset, monkeypatch):
+    for var in ("OPENAI_API_KEY", "GEMINI_API_KEY", "DEEPINFRA_API_KEY"):
+        monkeypatch.setenv(var, "sk-test")
+    extra = {"litellm": ["model.name=openai/x"], "replay": ["model.source=r1"]}.get(preset, [])
+    cfg = compose_config([f"model={preset}", *extra])
+    schema = next(s for s in SCHEMAS.values() if s._target_ == cfg.model._target_)
+    assert set(cfg.model) == set(schema.__dataclass_fields__)  # its own fields, no others
+    model = build_model(cfg.model, cache_dir=None)
+    assert model.id == preset and type(model).__name__ == cfg.model._target_.rsplit(".", 1)[1]
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["model=oracle", "model.temperature=0.5"],
+        ["model=gpt-4.1-mini", "model.swap_prob=0.5"],
+        ["model=noisy_oracle", "model.api_base=http://127.0.0.1:1/v1"],
+        ["model=smollm2", "model.timeout=3"],
+    ],
+)
+def test_a_key_the_model_does_not_have_fails_at_composition(overrides):
+    with pytest.raises(ConfigCompositionException, match=overrides[1].split("=")[0]):
+        compose_config(overrides)
+
+
+def test_a_text_only_model_refuses_images():
+    cfg = compose_config(["model=smollm2", "model.images=true"])
+    with pytest.raises(ModelConfigError, match="text only"):
+        build_model(cfg.model, cache_dir=None)
+
+
+class Counting:
+    """A model that answers with its call count; keyed by the prompt unless told not to."""
+
+    takes_images = False
+
+    def __init__(self, keyed=True, text="plan"):
+        self.id, self.calls, self.keyed, self.text = "counting", 0, keyed, text
+
+    def check_ready(self):
+        return None
+
+    def describe(self):
+        return {"model_string": "test/counting", "endpoint": "here"}
+
+    def cache_key(self, query):
+        return query.messages[0]["content"] if self.keyed else None
+
+    def complete(self, query):
+        self.calls += 1
+        return Reply(f"{self.text} {self.calls}" if self.text else "", 10, 5, 0.01, latency_s=1.0)
+
+
+def _ask(model, prompt):
+    return model.complete(Query([{"role": "user", "content": prompt}], None))
+
+
+def test_the_cache_wrapper_answers_a_known_request_from_the_store(tmp_path):
+    inner = Counting()
+    model = CachedModel(inner, ResponseCache(tmp_path))
+    first, again, other = _ask(model, "a"), _ask(model, "a"), _ask(model, "b")
+    assert (first.text, first.cache_hit, inner.calls) == ("plan 1", False, 2)
+    assert (again.text, again.cache_hit, again.cost_usd, again.latency_s) == (
+        "plan 1",
+        True,
+        0.0,
+        0.0,
+    )
+    assert (again.prompt_tokens, again.completion_tokens) == (10, 5) and other.text == "plan 2"
+    # another process's wrapper reads what this one stored
+    assert _ask(CachedModel(Counting(), ResponseCache(tmp_path)), "a").cache_hit
+
+
+def test_the_cache_wrapper_keeps_no_unkeyed_and_no_empty_answer(tmp_path):
+    unkeyed = CachedModel(Counting(keyed=False), ResponseCache(tmp_path))
+    assert [_ask(unkeyed, "a").text for _ in range(2)] == ["plan 1", "plan 2"]
+    empty = Counting(text="")
+    model = CachedModel(empty, ResponseCache(tmp_path / "e"))
+    assert not _ask(model, "a").cache_hit and not _ask(model, "a").cache_hit and empty.calls == 2
+
+
+def test_build_model_wraps_only_models_that_key_their_queries(tmp_path, monkeypatch):
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test")
+    llm = build_model(compose_config(["model=gpt-4.1-mini"]).model, cache_dir=str(tmp_path))
+    assert isinstance(llm, CachedModel) and llm.id == "gpt-4.1-mini" and llm.takes_images
+    oracle = build_model(OracleConfig(id="oracle"), cache_dir=str(tmp_path))
+    assert not isinstance(oracle, CachedModel) and oracle._disk is not None  # its plan memo
+    hot = build_model(
+        compose_config(["model=gpt-4.1-mini", "model.temperature=0.7"]).model, str(tmp_path)
+    )
+    assert hot.model.cache_key(Query([{"role": "user", "content": "x"}], None)) is None
