@@ -89,16 +89,7 @@ def _grasp_clear(
 
 def _clear_of_receptacles(task: TaskSpec, spec: ObjectSpec, x: float, y: float) -> bool:
     r = spec.footprint_radius + layout.RECEPTACLE_GAP
-    for rec in task.receptacles:
-        cx, cy = rec.center
-        if rec.kind == "basket":
-            hx, hy = rec.half_size[0] + rec.wall, rec.half_size[1] + rec.wall
-            dx, dy = max(abs(x - cx) - hx, 0.0), max(abs(y - cy) - hy, 0.0)
-            if np.hypot(dx, dy) < r:
-                return False
-        elif np.hypot(x - cx, y - cy) < rec.radius + rec.wall + r:
-            return False
-    return True
+    return all(rec.keeps_clear(x, y, r) for rec in task.receptacles)
 
 
 def _sample(

@@ -73,7 +73,7 @@ def test_every_preset_names_its_schema_and_builds(preset, monkeypatch):
         ["model=oracle", "model.temperature=0.5"],
         ["model=gpt-4.1-mini", "model.swap_prob=0.5"],
         ["model=noisy_oracle", "model.api_base=http://127.0.0.1:1/v1"],
-        ["model=smollm2", "model.timeout=3"],
+        ["model=smollm2", "model.api_base=http://127.0.0.1:1/v1"],
     ],
 )
 def test_a_key_the_model_does_not_have_fails_at_composition(overrides):

@@ -158,3 +158,46 @@ def test_logical_sequence_uses_first_placement_and_last_receptacle():
     s = seq([("a", None), ("b", "basket")], OBJS)
     assert s.order == ("b",)
     assert s.final["a"] is None
+
+
+def _orders(names, length):
+    import itertools
+
+    return itertools.permutations(names, length)
+
+
+@pytest.mark.parametrize("task_id", list(SATISFYING))
+def test_a_prefix_some_completion_satisfies_is_never_pruned(task_id):
+    """``can_still_hold`` is sound: of every prefix of every order (objects into their
+    receptacles as SATISFYING has them), one that extends to an order satisfying a rule is
+    kept; and the pruning rules do prune (each answers False somewhere)."""
+    task = get_task(task_id)
+    target = dict(SATISFYING[task_id])
+    names = list(target)[:6]  # 6! orders: every prefix of them, for each rule
+    others = [n for n in task.object_names if n not in names]
+    rules = [r for r in task.rules if not set(getattr(r, "__dict__", {}).values()) & set(others)]
+
+    def seq(order):
+        return LogicalSequence.from_events([PlaceEvent(o, target[o]) for o in order], names)
+
+    for rule in rules:
+        holds = {order for order in _orders(names, len(names)) if not rule.violated(seq(order))}
+        extendable = {order[:i] for order in holds for i in range(len(order) + 1)}
+        pruned = 0
+        for length in range(len(names) + 1):
+            for prefix in _orders(names, length):
+                keep = rule.can_still_hold(seq(prefix))
+                assert keep or prefix not in extendable, (rule, prefix)
+                pruned += not keep
+        if isinstance(rule, (Before, Adjacent, RightAfter, NotAdjacent, NotFirst)):
+            assert pruned, rule
+
+
+def test_monotone_rules_prune_exactly_where_broken_and_presence_rules_never():
+    seq = LogicalSequence.from_events([PlaceEvent("a", "basket"), PlaceEvent("b", "basket")], "abc")
+    assert not Before("b", "a").can_still_hold(seq) and Before("a", "b").can_still_hold(seq)
+    assert not NotAdjacent("a", "b").can_still_hold(seq) and not NotFirst("a").can_still_hold(seq)
+    assert Adjacent("b", "c").can_still_hold(seq) and not Adjacent("a", "c").can_still_hold(seq)
+    assert RightAfter("c", "b").can_still_hold(seq) and not RightAfter("c", "a").can_still_hold(seq)
+    assert In("c", "plate").can_still_hold(seq) and NotLast("b").can_still_hold(seq)
+    assert In("c", "plate").violated(seq)  # violated so far, yet a later place can satisfy it

@@ -16,11 +16,15 @@ from omegaconf import MISSING
 
 @dataclass
 class ModelSchema:
-    """What every model has: its id, the class that builds it, and the trial's time limit."""
+    """What every model has: its id, the class that builds it, the trial's time limit, and the
+    request settings a sweep over several models sets once (``model.timeout=60``): a model that
+    sends no request (the oracles, a local model) has nothing to time out or retry."""
 
     id: str = MISSING
     _target_: str = MISSING
     trial_timeout: float = 1800.0  # seconds one trial may take; its next request fails past it
+    timeout: float = 120.0  # seconds per request
+    num_retries: int = 4
 
 
 @dataclass
@@ -32,8 +36,6 @@ class LiteLLMConfig(ModelSchema):
     name: str | None = None  # litellm model string, e.g. "openai/gpt-4.1-mini"
     api_base: str | None = None  # an OpenAI-compatible server
     api_key_env: str | None = None  # environment variable that holds the key
-    timeout: float = 120.0  # seconds per request
-    num_retries: int = 4
     backoff_base_s: float = 1.0  # the first retry's wait; doubled (and jittered) for each further
     retry_budget_s: float = 300.0  # no retry starts past this many seconds of one request's retries
     retry_after_max_s: float = 120.0  # the longest Retry-After honoured

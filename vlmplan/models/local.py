@@ -51,6 +51,8 @@ class SmolLM2Model:
         *,
         id: str,
         trial_timeout: float,
+        timeout: float,
+        num_retries: int,
         model_path: str | None,
         max_tokens: int,
         images: bool,

@@ -23,7 +23,9 @@ class OracleModel:
 
     takes_images = False
 
-    def __init__(self, *, id: str, trial_timeout: float) -> None:
+    def __init__(self, *, id: str, trial_timeout: float, timeout: float, num_retries: int) -> None:
+        """The fields of :class:`~vlmplan.models.configs.OracleConfig` (it sends no request:
+        ``timeout`` and ``num_retries`` have nothing to act on)."""
         self.id = id
         self.trial_timeout = float(trial_timeout)
         self._disk: ResponseCache | None = None
@@ -115,6 +117,8 @@ class NoisyOracleModel(OracleModel):
         *,
         id: str,
         trial_timeout: float,
+        timeout: float,
+        num_retries: int,
         seed: int,
         swap_prob: float,
         jitter: float,
@@ -122,7 +126,9 @@ class NoisyOracleModel(OracleModel):
         anchor_prob: float,
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.NoisyOracleConfig`."""
-        super().__init__(id=id, trial_timeout=trial_timeout)
+        super().__init__(
+            id=id, trial_timeout=trial_timeout, timeout=timeout, num_retries=num_retries
+        )
         self.seed = int(seed)
         self.swap_prob = float(swap_prob)
         self.jitter = float(jitter)

@@ -12,19 +12,7 @@ import numpy as np
 from vlmplan.models.base import Sandbox
 from vlmplan.parsing import Action
 from vlmplan.tasks import layout
-from vlmplan.tasks.rules import (
-    Adjacent,
-    AllBefore,
-    Before,
-    In,
-    LogicalSequence,
-    NotAdjacent,
-    NotFirst,
-    PlaceEvent,
-    PlaceOnce,
-    RightAfter,
-    Rule,
-)
+from vlmplan.tasks.rules import In, LogicalSequence, PlaceEvent
 from vlmplan.tasks.scene import Scene, SceneState, footprint
 from vlmplan.tasks.spec import Receptacle, TaskSpec
 
@@ -43,25 +31,6 @@ def target_receptacles(task: TaskSpec) -> dict[str, str]:
         if isinstance(rule, In):
             targets[rule.a] = rule.receptacle
     return targets
-
-
-def _dead(rule: Rule, seq: LogicalSequence) -> bool:
-    """True when no extension of this partial sequence can satisfy the rule."""
-    if isinstance(rule, (Before, NotAdjacent, NotFirst, AllBefore, PlaceOnce)):
-        return rule.violated(seq)
-    order = seq.order
-    if isinstance(rule, Adjacent):
-        ia, ib = seq.index(rule.a), seq.index(rule.b)
-        if ia is not None and ib is not None:
-            return abs(ia - ib) != 1
-        placed = ia if ia is not None else ib
-        return placed is not None and placed != len(order) - 1
-    if isinstance(rule, RightAfter):
-        ia, ib = seq.index(rule.a), seq.index(rule.b)
-        if ib is not None:
-            return ia is None or ib != ia + 1
-        return ia is not None and ia != len(order) - 1
-    return False
 
 
 def find_order(
@@ -83,7 +52,7 @@ def find_order(
 
     def dfs(order: list[str], left: list[str]) -> list[str] | None:
         seq = seq_of(order)
-        if any(_dead(rule, seq) for rule in rules):
+        if not all(rule.can_still_hold(seq) for rule in rules):
             return None
         if not left:
             return order if not any(rule.violated(seq) for rule in rules) else None
@@ -217,7 +186,7 @@ class OracleSearch:
             if o.name != obj and scene.held != o.name and scene.receptacle_of(o.name) == rec.name
         ]
         cx, cy = rec.center
-        ext = rec.half_size if rec.kind == "basket" else (rec.radius, rec.radius)
+        ext = rec.half_extent
         gx, gy = np.meshgrid(
             np.arange(cx - ext[0], cx + ext[0] + 1e-9, GRID_STEP),
             np.arange(cy - ext[1], cy + ext[1] + 1e-9, GRID_STEP),
@@ -226,7 +195,7 @@ class OracleSearch:
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
         inscribed = 0.5 * spec.width
         out = []
-        for theta in THETAS[: 1 if spec.shape in ("sphere", "cylinder") else len(THETAS)]:
+        for theta in THETAS[: 1 if spec.geometry.round else len(THETAS)]:
             local = footprint(spec, 0.0, 0.0, theta)
             inside = np.all(
                 rec.contains_xy(grid[:, None, :] + local[None], margin=WALL_MARGIN), axis=1

@@ -20,6 +20,8 @@ class ReplayModel:
         *,
         id: str,
         trial_timeout: float,
+        timeout: float,
+        num_retries: int,
         source: str | None,
         tracking_uri: str | None,
         expect_env: str | None,

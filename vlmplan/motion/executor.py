@@ -288,11 +288,7 @@ class MotionExecutor(Approach, Sweep, Release):
         held_pose = self._object_pose_matrix(obj)
         held_yaw = math.atan2(held_pose[1, 0], held_pose[0, 0])
         spec = task.object(obj)
-        variants = (
-            [0.0, math.pi]
-            if spec.shape not in ("sphere", "cylinder")
-            else [k * math.pi / 2 for k in range(4)]
-        )
+        variants = [k * math.pi / 2 for k in range(4)] if spec.geometry.round else [0.0, math.pi]
         local_pts = spec.hull_points()
         support, where = self._support_height(obj, x, y, theta, held_pose)
         candidates = []

@@ -27,10 +27,9 @@ GRASP_CLEARANCE = 0.006  # kept between the open fingers or the hand and a neigh
 
 def grasp_yaw_candidates(spec: ObjectSpec, yaw: float) -> list[float]:
     """Closing-axis yaws a top-down grasp may use (the executor tries the same ones)."""
-    if spec.shape in ("sphere", "cylinder"):
+    if spec.geometry.round:
         return [0.0, np.pi / 2]
-    if spec.shape == "box" and abs(spec.size[0] - spec.size[1]) < 1e-6:
+    narrow = spec.geometry.narrow_axis(spec.size)
+    if narrow is None:  # square: either way across
         return [yaw, yaw + np.pi / 2]
-    if spec.shape == "box" and spec.size[0] < spec.size[1]:
-        return [yaw]
-    return [yaw + np.pi / 2]  # long along x: close across y
+    return [yaw] if narrow == 0 else [yaw + np.pi / 2]  # close across the narrow axis

@@ -4,18 +4,16 @@ from __future__ import annotations
 
 from vlmplan.tasks import layout
 from vlmplan.tasks.rules import Adjacent, Before, NotAdjacent
-from vlmplan.tasks.spec import ObjectSpec, Receptacle
+from vlmplan.tasks.spec import Basket, ObjectSpec, Plate
 
-BASKET = Receptacle(
+BASKET = Basket(
     name="basket",
-    kind="basket",
     center=layout.BASKET_CENTER,
     half_size=layout.BASKET_INNER_HALF,
     rim_height=layout.BASKET_RIM_HEIGHT,
 )
-PLATE = Receptacle(
+PLATE = Plate(
     name="plate",
-    kind="plate",
     center=layout.PLATE_CENTER,
     radius=layout.PLATE_INNER_RADIUS,
     rim_height=layout.PLATE_RIM_HEIGHT,

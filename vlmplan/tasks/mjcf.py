@@ -6,26 +6,13 @@ from __future__ import annotations
 import numpy as np
 from robosuite.models.objects import CompositeObject
 
-from vlmplan.tasks.spec import ObjectSpec, Receptacle
-
-_LIE_ALONG_X = (0.7071067811865476, 0.0, 0.7071067811865476, 0.0)  # z axis -> x axis
+from vlmplan.tasks.spec import Basket, ObjectSpec, Plate
 
 
 def object_model(spec: ObjectSpec) -> CompositeObject:
     """One free-floating object of primitive geometry with the spec's dimensions."""
     sx, sy, sz = (0.5 * s for s in spec.size)
-    quat: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
-    size: tuple[float, ...]
-    if spec.shape == "box":
-        geom_type, size = "box", (sx, sy, sz)
-    elif spec.shape == "cylinder":
-        geom_type, size = "cylinder", (sx, sz)
-    elif spec.shape == "sphere":
-        geom_type, size = "sphere", (sx,)
-    elif spec.shape == "ellipsoid":
-        geom_type, size = "ellipsoid", (sx, sy, sz)
-    else:  # capsule lying along x: radius, half length of the cylindrical part
-        geom_type, size, quat = "capsule", (sy, sx - sy), _LIE_ALONG_X
+    geom_type, size, quat = spec.geometry.geom(spec.size)
     return CompositeObject(
         name=spec.name,
         total_size=(sx, sy, sz),
@@ -43,7 +30,7 @@ def object_model(spec: ObjectSpec) -> CompositeObject:
     )
 
 
-def basket_model(rec: Receptacle) -> CompositeObject:
+def basket_model(rec: Basket) -> CompositeObject:
     """A brown square tray: a floor and four low walls around the inner boundary."""
     hx, hy = rec.half_size
     w, h, f = rec.wall, rec.rim_height, rec.floor
@@ -60,7 +47,7 @@ def basket_model(rec: Receptacle) -> CompositeObject:
     return _fixed_composite(rec.name, (ox, oy, h / 2), geoms, shift_z=-h / 2)
 
 
-def plate_model(rec: Receptacle, segments: int = 24) -> CompositeObject:
+def plate_model(rec: Plate, segments: int = 24) -> CompositeObject:
     """A red disc with a low rim made of short boxes around the inner radius."""
     r, w, h, f = rec.radius, rec.wall, rec.rim_height, rec.floor
     red = (0.78, 0.12, 0.10, 1.0)

@@ -50,14 +50,27 @@ class LogicalSequence:
 
 
 class Rule:
-    """Base of the atomic rules; ``violated`` judges one logical sequence."""
+    """Base of the atomic rules: ``violated`` judges a whole logical sequence;
+    ``can_still_hold`` says whether some extension of a partial one may satisfy the rule (a
+    planner prunes on it). The default never prunes; a rule that, once broken, stays broken
+    whatever follows answers ``not violated``."""
 
     def violated(self, seq: LogicalSequence) -> bool:
         raise NotImplementedError
 
+    def can_still_hold(self, prefix: LogicalSequence) -> bool:
+        return True
+
+
+class _Monotone(Rule):
+    """A rule no later placement can repair once a prefix breaks it."""
+
+    def can_still_hold(self, prefix: LogicalSequence) -> bool:
+        return not self.violated(prefix)
+
 
 @dataclass(frozen=True)
-class Before(Rule):
+class Before(_Monotone):
     """A's first placement into a receptacle comes before B's."""
 
     a: str
@@ -82,6 +95,14 @@ class Adjacent(Rule):
         ia, ib = seq.index(self.a), seq.index(self.b)
         return ia is None or ib is None or abs(ia - ib) != 1
 
+    def can_still_hold(self, prefix: LogicalSequence) -> bool:
+        """Both placed: next to each other; one placed: it is the last so far."""
+        ia, ib = prefix.index(self.a), prefix.index(self.b)
+        if ia is not None and ib is not None:
+            return abs(ia - ib) == 1
+        placed = ia if ia is not None else ib
+        return placed is None or placed == len(prefix.order) - 1
+
     def __str__(self) -> str:
         return f"adjacent({self.a}, {self.b})"
 
@@ -97,12 +118,19 @@ class RightAfter(Rule):
         ia, ib = seq.index(self.a), seq.index(self.b)
         return ia is None or ib is None or ib != ia + 1
 
+    def can_still_hold(self, prefix: LogicalSequence) -> bool:
+        """B placed: right after A; only A placed: A is the last so far."""
+        ia, ib = prefix.index(self.a), prefix.index(self.b)
+        if ib is not None:
+            return ia is not None and ib == ia + 1
+        return ia is None or ia == len(prefix.order) - 1
+
     def __str__(self) -> str:
         return f"right_after({self.b}, {self.a})"
 
 
 @dataclass(frozen=True)
-class NotAdjacent(Rule):
+class NotAdjacent(_Monotone):
     """A and B are not consecutive."""
 
     a: str
@@ -117,7 +145,7 @@ class NotAdjacent(Rule):
 
 
 @dataclass(frozen=True)
-class NotFirst(Rule):
+class NotFirst(_Monotone):
     a: str
 
     def violated(self, seq: LogicalSequence) -> bool:
@@ -155,7 +183,7 @@ class In(Rule):
 
 
 @dataclass(frozen=True)
-class AllBefore(Rule):
+class AllBefore(_Monotone):
     """Every placement into R1 precedes every placement into R2."""
 
     first: str
@@ -175,7 +203,7 @@ class AllBefore(Rule):
 
 
 @dataclass(frozen=True)
-class PlaceOnce(Rule):
+class PlaceOnce(_Monotone):
     """No object is placed more than once (any placement counts, on the table too)."""
 
     def violated(self, seq: LogicalSequence) -> bool:

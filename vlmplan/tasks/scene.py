@@ -55,7 +55,7 @@ def scene_xml(task: TaskSpec) -> str:
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.mjcf_utils import array_to_string, new_element
 
-    from vlmplan.tasks.mjcf import basket_model, object_model, plate_model
+    from vlmplan.tasks.mjcf import object_model
 
     robot = Panda(idn=0)
     robot.add_base(robot_base_factory(robot.default_base, idn=0))
@@ -79,7 +79,7 @@ def scene_xml(task: TaskSpec) -> str:
 
     receptacles = []
     for rec in task.receptacles:
-        model = basket_model(rec) if rec.kind == "basket" else plate_model(rec)
+        model = rec.model()
         body = model.get_obj()
         body.set(
             "pos",

@@ -4,81 +4,118 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from vlmplan.tasks.rules import Rule
 
-# Shapes: sizes are full extents in metres along the object's own axes. Ellipsoids and capsules
-# lie on their side with their long axis along the object's x (a prolate fruit standing on its
-# tip would fall over the moment physics runs).
-SHAPES = ("box", "cylinder", "sphere", "ellipsoid", "capsule")
+Size = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+_UPRIGHT: Quat = (1.0, 0.0, 0.0, 0.0)
+_LIE_ALONG_X: Quat = (0.7071067811865476, 0.0, 0.7071067811865476, 0.0)  # z axis -> x axis
 
 
-@dataclass(frozen=True)
-class ObjectSpec:
-    """One graspable object: ``size`` is (x, y, z) full extents in metres."""
+class Shape:
+    """An object's primitive geometry. Sizes are full extents in metres along the object's own
+    axes. Ellipsoids and capsules lie on their side with their long axis along the object's x
+    (a prolate fruit standing on its tip would fall over the moment physics runs)."""
 
     name: str
-    shape: str
-    size: tuple[float, float, float]
-    rgba: tuple[float, float, float, float]
-    density: float = 500.0
+    round: bool = False  # the footprint is a circle: every yaw looks the same from above
 
-    def __post_init__(self) -> None:
-        if self.shape not in SHAPES:
-            raise ValueError(f"object {self.name!r}: shape {self.shape!r} not in {SHAPES}")
-
-    @property
-    def height(self) -> float:
-        return self.size[2]
-
-    @property
-    def width(self) -> float:
-        """The smaller horizontal extent: what the fingers close across."""
-        return min(self.size[0], self.size[1])
-
-    @property
-    def footprint_radius(self) -> float:
+    def footprint_radius(self, size: Size) -> float:
         """Radius of the smallest upright circle around the footprint, at any yaw."""
-        return (
-            0.5 * float(np.hypot(self.size[0], self.size[1]))
-            if self.shape == "box"
-            else 0.5 * max(self.size[0], self.size[1])
+        return 0.5 * max(size[0], size[1])
+
+    def narrow_axis(self, size: Size) -> int | None:
+        """The horizontal axis (0: x, 1: y) across which the object is narrower; None when
+        neither is (a square or round footprint)."""
+        return None if self.round else 1
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        """Points in the object's frame whose convex hull contains the object (conservative)."""
+        raise NotImplementedError
+
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        """The MuJoCo geom: its type, its size parameters and its orientation in the body."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return self.name
+
+
+def _ring(n: int) -> np.ndarray:
+    """Unit directions of a polygon circumscribed about the unit circle (vertex radius
+    1 / cos(pi / n)): rings of them bound round shapes from outside."""
+    angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1) * (1.0 / np.cos(np.pi / n))
+
+
+class Box(Shape):
+    name = "box"
+
+    def footprint_radius(self, size: Size) -> float:
+        return 0.5 * float(np.hypot(size[0], size[1]))
+
+    def narrow_axis(self, size: Size) -> int | None:
+        if abs(size[0] - size[1]) < 1e-6:
+            return None
+        return 0 if size[0] < size[1] else 1
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        sx, sy, sz = (0.5 * s for s in size)
+        return np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        return "box", tuple(0.5 * s for s in size), _UPRIGHT
+
+
+class Cylinder(Shape):
+    name = "cylinder"
+    round = True
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        sx, sy, sz = (0.5 * s for s in size)
+        ring = _ring(n)
+        return np.concatenate(
+            [np.column_stack([ring[:, 0] * sx, ring[:, 1] * sy, np.full(n, z)]) for z in (-sz, sz)]
         )
 
-    def hull_points(self, n: int = 24) -> np.ndarray:
-        """Points in the object's frame whose convex hull contains the object (conservative).
-        Computed once per object and size; the array is read-only."""
-        return _hull_points(self, n)
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        return "cylinder", (0.5 * size[0], 0.5 * size[2]), _UPRIGHT
 
-    def _make_hull_points(self, n: int) -> np.ndarray:
-        sx, sy, sz = (0.5 * s for s in self.size)
-        if self.shape == "box":
-            corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
-            return corners
-        # Round shapes: a circumscribed polygon (vertex radius r / cos(pi / n)) on a few levels.
-        inflate = 1.0 / np.cos(np.pi / n)
-        angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-        ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * inflate
-        if self.shape == "cylinder":
-            levels = [(-sz, 1.0), (sz, 1.0)]
-            pts = [
-                np.column_stack([ring[:, 0] * sx, ring[:, 1] * sy, np.full(n, z)])
-                for z, _ in levels
-            ]
-            return np.concatenate(pts)
-        if self.shape == "capsule":
-            r, half_len = sy, sx - sy
-            pts = []
-            for cx in (-half_len, half_len):
-                for zf in np.linspace(-1.0, 1.0, 5):
-                    rr = r * np.sqrt(max(0.0, 1 - zf * zf)) * inflate / np.cos(np.pi / 10)
-                    pts.append(
-                        np.column_stack([cx + ring[:, 0] * rr, ring[:, 1] * rr, np.full(n, zf * r)])
-                    )
-            return np.concatenate(pts)
-        # sphere / ellipsoid: latitude rings, each circumscribed, plus the poles.
+
+class Capsule(Shape):
+    """Lying along x: a cylinder of the y radius with hemispherical ends."""
+
+    name = "capsule"
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        sx, sy, _ = (0.5 * s for s in size)
+        ring, inflate = _ring(n), 1.0 / np.cos(np.pi / n)
+        r, half_len = sy, sx - sy
+        pts = []
+        for cx in (-half_len, half_len):
+            for zf in np.linspace(-1.0, 1.0, 5):
+                rr = r * np.sqrt(max(0.0, 1 - zf * zf)) * inflate / np.cos(np.pi / 10)
+                pts.append(
+                    np.column_stack([cx + ring[:, 0] * rr, ring[:, 1] * rr, np.full(n, zf * r)])
+                )
+        return np.concatenate(pts)
+
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        sx, sy = 0.5 * size[0], 0.5 * size[1]
+        return "capsule", (sy, sx - sy), _LIE_ALONG_X  # radius, half length of the cylinder
+
+
+class Ellipsoid(Shape):
+    name = "ellipsoid"
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        """Latitude rings, each circumscribed, plus the poles."""
+        sx, sy, sz = (0.5 * s for s in size)
+        ring = _ring(n)
         pts = [np.array([[0.0, 0.0, -sz], [0.0, 0.0, sz]])]
         lat_n = 8
         lat_inflate = 1.0 / np.cos(np.pi / (2 * lat_n))
@@ -96,42 +133,160 @@ class ObjectSpec:
         )
         return np.concatenate(pts)
 
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        return "ellipsoid", tuple(0.5 * s for s in size), _UPRIGHT
+
+
+class Sphere(Ellipsoid):
+    name = "sphere"
+    round = True
+
+    def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
+        return "sphere", (0.5 * size[0],), _UPRIGHT
+
+
+SHAPES: dict[str, Shape] = {
+    s.name: s for s in (Box(), Cylinder(), Sphere(), Ellipsoid(), Capsule())
+}
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One graspable object: ``shape`` names one of :data:`SHAPES`; ``size`` is (x, y, z) full
+    extents in metres."""
+
+    name: str
+    shape: str
+    size: Size
+    rgba: tuple[float, float, float, float]
+    density: float = 500.0
+
+    def __post_init__(self) -> None:
+        if self.shape not in SHAPES:
+            raise ValueError(f"object {self.name!r}: shape {self.shape!r} not in {tuple(SHAPES)}")
+
+    @property
+    def geometry(self) -> Shape:
+        return SHAPES[self.shape]
+
+    @property
+    def height(self) -> float:
+        return self.size[2]
+
+    @property
+    def width(self) -> float:
+        """The smaller horizontal extent: what the fingers close across."""
+        return min(self.size[0], self.size[1])
+
+    @property
+    def footprint_radius(self) -> float:
+        """Radius of the smallest upright circle around the footprint, at any yaw."""
+        return self.geometry.footprint_radius(self.size)
+
+    def hull_points(self, n: int = 24) -> np.ndarray:
+        """Points in the object's frame whose convex hull contains the object (conservative).
+        Computed once per object and size; the array is read-only."""
+        return _hull_points(self, n)
+
 
 @functools.cache
 def _hull_points(spec: ObjectSpec, n: int) -> np.ndarray:
-    pts = spec._make_hull_points(n)
+    pts = spec.geometry.hull_points(spec.size, n)
     pts.setflags(write=False)
     return pts
 
 
 @dataclass(frozen=True)
 class Receptacle:
-    """A basket (rectangular, ``half_size`` inner half extents) or a plate (``radius`` inner)."""
+    """Where objects go: ``center`` of the inner floor, a rim of ``rim_height`` and ``wall``
+    thickness around the inner boundary, a floor ``floor`` thick."""
 
     name: str
-    kind: str  # "basket" | "plate"
     center: tuple[float, float]
-    half_size: tuple[float, float] = (0.0, 0.0)
-    radius: float = 0.0
     rim_height: float = 0.015
     wall: float = 0.01
     floor: float = 0.005
 
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        """Half extents in x and y of the box around the inner boundary."""
+        raise NotImplementedError
+
     def contains_xy(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Which of the points ``xy`` (…, 2) lie within the inner boundary shrunk by ``margin``."""
+        raise NotImplementedError
+
+    def keeps_clear(self, x: float, y: float, radius: float) -> bool:
+        """Whether a circle of ``radius`` at (x, y) stays off the receptacle, walls included."""
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        """The receptacle's line in the prompt's scene description."""
+        raise NotImplementedError
+
+    def model(self) -> Any:
+        """Its MJCF, as a robosuite object (``tasks.mjcf``)."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Basket(Receptacle):
+    """A rectangular tray: ``half_size`` is the inner half extents."""
+
+    half_size: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        return self.half_size
+
+    def contains_xy(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
         d = np.asarray(xy, dtype=float) - np.asarray(self.center)
-        if self.kind == "basket":
-            return (np.abs(d[..., 0]) <= self.half_size[0] - margin) & (
-                np.abs(d[..., 1]) <= self.half_size[1] - margin
-            )
+        return (np.abs(d[..., 0]) <= self.half_size[0] - margin) & (
+            np.abs(d[..., 1]) <= self.half_size[1] - margin
+        )
+
+    def keeps_clear(self, x: float, y: float, radius: float) -> bool:
+        cx, cy = self.center
+        hx, hy = self.half_size[0] + self.wall, self.half_size[1] + self.wall
+        dx, dy = max(abs(x - cx) - hx, 0.0), max(abs(y - cy) - hy, 0.0)
+        return not np.hypot(dx, dy) < radius
+
+    def describe(self) -> str:
+        (cx, cy), (hx, hy) = self.center, self.half_size
+        return f"- {self.name}: x from {cx - hx:.3f} to {cx + hx:.3f}, y from {cy - hy:.3f} to {cy + hy:.3f}"
+
+    def model(self) -> Any:
+        from vlmplan.tasks.mjcf import basket_model
+
+        return basket_model(self)
+
+
+@dataclass(frozen=True)
+class Plate(Receptacle):
+    """A disc with a low rim: ``radius`` is the inner radius."""
+
+    radius: float = 0.0
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        return (self.radius, self.radius)
+
+    def contains_xy(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        d = np.asarray(xy, dtype=float) - np.asarray(self.center)
         return np.hypot(d[..., 0], d[..., 1]) <= self.radius - margin
+
+    def keeps_clear(self, x: float, y: float, radius: float) -> bool:
+        cx, cy = self.center
+        return not np.hypot(x - cx, y - cy) < self.radius + self.wall + radius
 
     def describe(self) -> str:
         cx, cy = self.center
-        if self.kind == "basket":
-            hx, hy = self.half_size
-            return f"- {self.name}: x from {cx - hx:.3f} to {cx + hx:.3f}, y from {cy - hy:.3f} to {cy + hy:.3f}"
         return f"- {self.name}: centre ({cx:.3f}, {cy:.3f}), radius {self.radius:.3f}"
+
+    def model(self) -> Any:
+        from vlmplan.tasks.mjcf import plate_model
+
+        return plate_model(self)
 
 
 @dataclass(frozen=True)
