@@ -74,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
 
             print(guide(args.tracking_uri, args.experiment, args.report, args.mlflow_ui))
         else:
-            from analysis.observations import markdown, observations
+            from analysis.observations import observations
             from analysis.report import to_json
+            from analysis.sentences import markdown
 
             found = observations(summary_mod.read(args.summary), args.holm)
             sys.stdout.write(to_json(found) if args.json else markdown(found))

@@ -8,7 +8,8 @@ from pathlib import Path
 import pandas as pd
 
 from analysis.figures import write_figures
-from analysis.observations import markdown, observations
+from analysis.observations import observations
+from analysis.sentences import markdown
 from analysis.tables import write_tables
 
 

@@ -445,7 +445,7 @@ def test_trials_are_recorded_by_one_writer_off_the_trial_threads(make_cfg, tmp_p
 def test_a_store_failure_on_the_writer_reaches_the_job():
     """The writer's failure is raised by the next hand-over and by flush; later trials are not
     written after it."""
-    from vlmplan.tracking import _Writer
+    from vlmplan.concurrency import Writer
 
     written: list[int] = []
 
@@ -454,7 +454,7 @@ def test_a_store_failure_on_the_writer_reaches_the_job():
             raise RuntimeError("store gone")
         written.append(n)
 
-    writer = _Writer(write)
+    writer = Writer(write)
     writer.submit(0)
     writer.submit(1)
     with pytest.raises(RuntimeError, match="store gone"):

@@ -14,18 +14,16 @@ import functools
 import json
 import logging
 import os
-import queue
 import socket
 import tempfile
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
 import vlmplan
+from vlmplan.concurrency import Writer
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome
 from vlmplan.provenance import git_commit
 from vlmplan.records import RETRIED_CAUSES, TrialRecord
@@ -82,59 +80,6 @@ EXPERIMENT_TAGS = {
 def ui_url(experiment_id: str, base: str = "http://127.0.0.1:5000") -> str:
     """The MLflow UI's runs table of the experiment, in the study's view."""
     return f"{base}/#/experiments/{experiment_id}/runs?viewStateShareKey={STUDY_VIEW}"
-
-
-class _Writer:
-    """The threads that record a job's trials in MLflow, as they finish.
-
-    A trial thread hands its finished record over and goes on (its files are already on disk):
-    with 16 trials finishing together, each waited for the others' records under one lock, and
-    every store call of theirs competed with the trials' own work. One writer: the store's
-    writes are serial anyway (four writers against ``mlflow server`` took twice as long, its
-    SQLite behind it contended). A failure of the store is raised in the next trial that finishes
-    and by :meth:`flush`; the trials after it are not recorded (their files stay on disk, and
-    a rerun records them)."""
-
-    def __init__(self, write: Callable[..., Any], threads: int = 1) -> None:
-        self._write = write
-        self._queue: queue.Queue = queue.Queue()
-        self.error: BaseException | None = None
-        self._threads = [
-            threading.Thread(target=self._serve, name="mlflow-writer", daemon=True)
-            for _ in range(threads)
-        ]
-        for thread in self._threads:
-            thread.start()
-
-    def _serve(self) -> None:
-        while True:
-            item = self._queue.get()
-            try:
-                if item is None:
-                    return
-                if self.error is None:
-                    self._write(*item)
-            except BaseException as err:
-                self.error = err
-            finally:
-                self._queue.task_done()
-
-    def submit(self, *item: Any) -> None:
-        if self.error is not None:
-            raise self.error
-        self._queue.put(item)
-
-    def flush(self) -> None:
-        """Wait until every trial handed over is recorded; raise the store's failure, if any."""
-        self._queue.join()
-        if self.error is not None:
-            raise self.error
-
-    def close(self) -> None:
-        for _ in self._threads:
-            self._queue.put(None)
-        for thread in self._threads:
-            thread.join()
 
 
 class Tracker:
@@ -202,7 +147,7 @@ class Tracker:
         }
         self.run_name = scenario.label
         self.scenario_run_id: str | None = None
-        self._writer: _Writer | None = None
+        self._writer: Writer | None = None
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held while this job runs the scenario (see :func:`scenario_lock`)."""
@@ -304,7 +249,7 @@ class Tracker:
         in ``files`` (its ``trial.json`` and images) as its artifacts. The writing happens on
         the job's writer thread; :meth:`flush` waits for it."""
         if self._writer is None:
-            self._writer = _Writer(self._write_trial)
+            self._writer = Writer(self._write_trial)
         self._writer.submit(record, files)
 
     def flush(self) -> None:

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from analysis import summary as summary_mod
-from analysis.observations import observations, sentence
+from analysis.observations import observations
+from analysis.sentences import sentence
 from tests.fakeserver import FakeServer, completion
 from tests.test_tracking import by_kind, runs
 from vlmplan.run import run_scenario

@@ -10,18 +10,11 @@ failure no retry can fix (a refused key, an unknown model, a rejected request) r
 
 from __future__ import annotations
 
-import datetime
-import email.utils
 import logging
-import math
 import os
-import queue
 import random
 import threading
 import time
-from collections.abc import Callable
-from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any
 
 from vlmplan.credentials import redact, register_secret
@@ -33,11 +26,23 @@ from vlmplan.models.base import (
     Reply,
 )
 from vlmplan.models.cache import request_key
+from vlmplan.models.replies import (
+    PROVIDER_KEYS,
+    EmptyCompletion,
+    MalformedResponse,
+    content_of,
+    describe_error,
+    fatal_errors,
+    not_fatal_errors,
+    retry_after,
+    retryable_errors,
+    usage_of,
+)
+from vlmplan.models.requests import RequestDeadline, completion_within
 
 log = logging.getLogger(__name__)
 _import_lock = threading.Lock()
 BACKOFF_MAX_S = 30.0
-MAX_TOKENS = 10_000_000  # more tokens in one request is not a count, it is a fault
 MAX_COST_USD = 100.0  # likewise for the price of one request
 
 
@@ -135,9 +140,9 @@ class LiteLLMModel:
 
     def _fatal(self, err: BaseException, status: int | None) -> ModelFatalError:
         """The message for a failure no retry can fix: the cause and the setting to change."""
-        what = _describe(err)
+        what = describe_error(err)
         if status in (401, 403):
-            var = self.api_key_env or _PROVIDER_KEYS.get(str(self.name).split("/")[0])
+            var = self.api_key_env or PROVIDER_KEYS.get(str(self.name).split("/")[0])
             fix = (
                 f"check the key in the environment variable {var}"
                 if var
@@ -157,7 +162,7 @@ class LiteLLMModel:
         attempt and no wait runs past it."""
         litellm = import_litellm()
         retryable: tuple[type[BaseException], ...] = (
-            *_retryable_errors(litellm),
+            *retryable_errors(litellm),
             MalformedResponse,
             EmptyCompletion,
             RequestDeadline,
@@ -172,7 +177,7 @@ class LiteLLMModel:
         last: BaseException | None = None
         start = time.perf_counter()
         began = time.monotonic()
-        fatal = _fatal_errors(litellm)
+        fatal = fatal_errors(litellm)
         for attempt in range(self.num_retries + 1):
             limit = self.timeout
             if deadline is not None:
@@ -180,13 +185,13 @@ class LiteLLMModel:
                 if limit <= 0:
                     raise ModelServiceError(
                         f"{self.id}: the trial's time limit (model.trial_timeout) was reached"
-                        + (f" after: {_describe(last)}" if last else "")
+                        + (f" after: {describe_error(last)}" if last else "")
                     )
             try:
-                response = _completion_within(litellm, kwargs, limit)
-                text, finish_reason = _content(response)
+                response = completion_within(litellm, kwargs, limit)
+                text, finish_reason = content_of(response)
                 text = redact(text)  # a key echoed by a server is never stored
-                usage, notes = _usage(getattr(response, "usage", None))
+                usage, notes = usage_of(getattr(response, "usage", None))
                 if not text.strip() and usage[1] <= 0:
                     raise EmptyCompletion(f"empty completion from {self.endpoint}")
                 cost, cost_note = self._cost(litellm, response, usage)
@@ -201,9 +206,9 @@ class LiteLLMModel:
                     finish_reason=finish_reason,
                 )
             except fatal as err:
-                if not isinstance(err, _not_fatal(litellm)):
+                if not isinstance(err, not_fatal_errors(litellm)):
                     raise self._fatal(err, getattr(err, "status_code", None)) from err
-                raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
+                raise ModelServiceError(f"{self.id}: {describe_error(err)}") from err
             except retryable as err:
                 last = err
                 if attempt >= self.num_retries:
@@ -214,7 +219,7 @@ class LiteLLMModel:
                     log.warning(
                         "%s: %s; the next retry (in %.1f s) would pass model.retry_budget_s=%g",
                         self.id,
-                        _describe(err),
+                        describe_error(err),
                         delay,
                         self.retry_budget_s,
                     )
@@ -222,22 +227,24 @@ class LiteLLMModel:
                 if deadline is not None and time.monotonic() + delay >= deadline:
                     raise ModelServiceError(
                         f"{self.id}: the trial's time limit (model.trial_timeout) comes before "
-                        f"the next retry, after: {_describe(err)}"
+                        f"the next retry, after: {describe_error(err)}"
                     ) from err
                 log.warning(
                     "%s: %s; retry %d/%d in %.1f s",
                     self.id,
-                    _describe(err),
+                    describe_error(err),
                     attempt + 1,
                     self.num_retries,
                     delay,
                 )
                 time.sleep(delay)
             except Exception as err:  # not worth retrying, and not the configuration's fault
-                raise ModelServiceError(f"{self.id}: {_describe(err)}") from err
+                raise ModelServiceError(f"{self.id}: {describe_error(err)}") from err
         assert last is not None
         reason = (
-            str(last) if isinstance(last, (EmptyCompletion, RequestDeadline)) else _describe(last)
+            str(last)
+            if isinstance(last, (EmptyCompletion, RequestDeadline))
+            else describe_error(last)
         )
         raise ModelServiceError(
             f"{self.id}: gave up after {attempt + 1} attempts: {reason}"
@@ -246,7 +253,7 @@ class LiteLLMModel:
     def _delay(self, err: BaseException, attempt: int) -> float:
         """The server's ``Retry-After`` (seconds or an HTTP date), capped by
         ``model.retry_after_max_s``; else jittered exponential back-off."""
-        after = _retry_after(err)
+        after = retry_after(err)
         if after is not None:
             return min(after, self.retry_after_max_s)
         return min(BACKOFF_MAX_S, self.backoff_base_s * 2**attempt) * random.uniform(0.5, 1.5)
@@ -267,185 +274,3 @@ class LiteLLMModel:
         if not (0.0 <= cost <= MAX_COST_USD):
             return 0.0, [f"cost {cost!r} USD refused as absurd (recorded as 0, unknown)"]
         return cost, []
-
-
-class _RequestThreads:
-    """Daemon threads that send requests, reused from request to request (a thread per request
-    would give the allocator a new arena each time, and the process would grow), and never
-    holding up the process's exit (a request past its deadline is left to end on its own)."""
-
-    def __init__(self) -> None:
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()
-        self._idle = 0
-
-    def submit(self, fn: Callable[..., Any], kwargs: dict[str, Any]) -> Future:
-        future: Future = Future()
-        with self._lock:
-            if self._idle:
-                self._idle -= 1
-            else:
-                threading.Thread(target=self._work, name="model-request", daemon=True).start()
-        self._queue.put((future, fn, kwargs))
-        return future
-
-    def _work(self) -> None:
-        while True:
-            future, fn, kwargs = self._queue.get()
-            if not future.set_running_or_notify_cancel():
-                with self._lock:
-                    self._idle += 1
-                continue
-            try:
-                result, error = fn(**kwargs), None
-            except BaseException as err:  # handed to the caller
-                result, error = None, err
-            with self._lock:  # idle before the caller learns the outcome: its next request
-                self._idle += 1  # reuses this thread instead of starting one more
-            if error is None:
-                future.set_result(result)
-            else:
-                future.set_exception(error)
-
-
-_REQUESTS = _RequestThreads()
-
-
-def _completion_within(litellm, kwargs: dict[str, Any], seconds: float) -> Any:
-    """``litellm.completion`` that returns within ``seconds`` in all (its own ``timeout`` bounds
-    each wait for a byte, not the whole reply): a slower reply raises :class:`RequestDeadline`
-    and its request is left to end on its own."""
-    future = _REQUESTS.submit(litellm.completion, kwargs)
-    try:
-        return future.result(timeout=max(0.0, seconds))
-    except FutureTimeout:
-        raise RequestDeadline(
-            f"Timeout: no complete reply within {seconds:.1f} s (model.timeout)"
-        ) from None
-
-
-def _usage(usage: Any) -> tuple[tuple[int, int], list[str]]:
-    """(prompt, completion) tokens as the server reports them; a count that is not a whole
-    number from 0 to MAX_TOKENS is recorded as 0 (unknown), with a note."""
-    counts, notes = [], []
-    for field in ("prompt_tokens", "completion_tokens"):
-        value = getattr(usage, field, None)
-        if value is None:
-            counts.append(0)
-            continue
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            number = math.nan
-        if not (math.isfinite(number) and number == int(number) and 0 <= number <= MAX_TOKENS):
-            notes.append(f"{field} {value!r} refused as absurd (recorded as 0, unknown)")
-            counts.append(0)
-        else:
-            counts.append(int(number))
-    return (counts[0], counts[1]), notes
-
-
-def _retry_after(err: BaseException) -> float | None:
-    """Seconds from a ``Retry-After`` header (delta-seconds or an HTTP date), if any."""
-    headers = getattr(err, "litellm_response_headers", None) or getattr(
-        getattr(err, "response", None), "headers", None
-    )
-    if not headers:
-        return None
-    value = headers.get("retry-after") or headers.get("Retry-After")
-    if value is None:
-        return None
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        pass
-    try:
-        when = email.utils.parsedate_to_datetime(str(value))
-    except (TypeError, ValueError):
-        return None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=datetime.timezone.utc)
-    return max(0.0, (when - datetime.datetime.now(datetime.timezone.utc)).total_seconds())
-
-
-class RequestDeadline(Exception):
-    """No complete reply within ``model.timeout`` (retried like a time-out)."""
-
-
-class MalformedResponse(Exception):
-    """A completion without the parts every completion has (the service's fault, retried)."""
-
-
-class EmptyCompletion(Exception):
-    """A 200 reply with no content, no tool call and no completion token: the server failed
-    (self-hosted servers do this under memory pressure), so it is retried like a 5xx."""
-
-
-# The variable each provider's key is read from when the preset names none.
-_PROVIDER_KEYS = {
-    "openai": "OPENAI_API_KEY",
-    "gemini": "GEMINI_API_KEY",
-    "anthropic": "ANTHROPIC_API_KEY",
-    "deepinfra": "DEEPINFRA_API_KEY",
-}
-
-
-def _content(response: Any) -> tuple[str, str | None]:
-    """The message text and the finish reason. A plan sent only as a tool call is read from the
-    call's arguments; a null content with no tool call is empty text."""
-    try:
-        choice = response.choices[0]
-        message = choice.message
-    except (AttributeError, IndexError, TypeError):
-        raise MalformedResponse("malformed response: no choices[0].message") from None
-    reason = getattr(choice, "finish_reason", None)
-    reason = str(reason) if reason is not None else None
-    text = getattr(message, "content", None)
-    text = text if isinstance(text, str) else ("" if text is None else str(text))
-    if not text.strip():
-        calls = getattr(message, "tool_calls", None) or []
-        arguments = [getattr(getattr(c, "function", None), "arguments", None) for c in calls]
-        text = "\n".join(a for a in arguments if isinstance(a, str))
-    return text, reason
-
-
-def _fatal_errors(litellm) -> tuple[type[BaseException], ...]:
-    """What no retry fixes: 400 (a request the service rejects), 401, 403, 404, 422."""
-    names = (
-        "AuthenticationError",
-        "PermissionDeniedError",
-        "NotFoundError",
-        "BadRequestError",
-        "UnprocessableEntityError",
-    )
-    return _error_types(litellm, names)
-
-
-def _not_fatal(litellm) -> tuple[type[BaseException], ...]:
-    """Bad requests that belong to one query, not to the configuration: the trial is invalid."""
-    return _error_types(litellm, ("ContextWindowExceededError", "ContentPolicyViolationError"))
-
-
-def _error_types(litellm, names: tuple[str, ...]) -> tuple[type[BaseException], ...]:
-    """The exception classes of these names that this litellm version has."""
-    return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
-
-
-def _retryable_errors(litellm) -> tuple[type[BaseException], ...]:
-    names = (
-        "RateLimitError",
-        "Timeout",
-        "APIConnectionError",
-        "InternalServerError",
-        "ServiceUnavailableError",
-        "APIError",
-        "BadGatewayError",
-    )
-    return _error_types(litellm, names)
-
-
-def _describe(err: BaseException) -> str:
-    text = redact(str(err)).replace("\n", " ")
-    if len(text) > 300:
-        text = text[:300] + "..."
-    return f"{type(err).__name__}: {text}"

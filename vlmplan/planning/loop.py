@@ -3,12 +3,8 @@ start on or off, query budget 2k/N) and open loop, run on one initial condition.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
 
 from vlmplan.conditions import initial_condition
 from vlmplan.credentials import redact
@@ -17,74 +13,25 @@ from vlmplan.models.base import (
     ModelFatalError,
     ModelServiceError,
     PlannerModel,
-    PlanningContext,
-    Query,
-    Reply,
 )
 from vlmplan.motion.executor import MotionExecutor
-from vlmplan.motion.sandbox import MotionSandbox
-from vlmplan.parsing import MAX_ACTIONS, Action, PlanParseError, parse_plan
+from vlmplan.parsing import Action
 from vlmplan.planning import prompts
-from vlmplan.planning.pairing import FirstAnswers, answer_key
-from vlmplan.records import ActionRecord, QueryRecord, TrialRecord
+from vlmplan.planning.ask import COMPUTE_SLOTS, Asking, Trace
+from vlmplan.planning.pairing import FirstAnswers
+from vlmplan.planning.planner import PlannerSpec
+from vlmplan.records import ActionRecord, TrialRecord
 from vlmplan.render import SharedRenderer, encode_png, shared_renderer
 from vlmplan.scenario import Scenario
 from vlmplan.storyboard import storyboard
 from vlmplan.tasks.rules import PlaceEvent
 from vlmplan.tasks.scene import Scene
 from vlmplan.tasks.spec import TaskSpec
-from vlmplan.tasks.state_text import domain_description, state_text
 
 log = logging.getLogger(__name__)
-# Finish reasons that mean the text is the model's whole answer; "length" means it was cut.
-ANSWERED = ("stop", "tool_calls", "function_call", "eos", "end_turn")
 
 
-@dataclass(frozen=True)
-class PlannerSpec:
-    """A planner resolved for a task: horizon N in actions and the query budget."""
-
-    id: str
-    closed_loop: bool
-    horizon: int | None
-    warm_start: bool
-    budget: int
-
-    @classmethod
-    def resolve(
-        cls, planner_id: str, kind: str, horizon: str | int, warm_start: bool, k: int
-    ) -> PlannerSpec:
-        if kind == "open_loop":
-            return cls(planner_id, False, None, False, 1)
-        n = (
-            {"full": k, "half": k // 2, "short": 2}.get(horizon, horizon)
-            if isinstance(horizon, str)
-            else int(horizon)
-        )
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(
-                f"planner.horizon={horizon!r}: allowed full, half, short or an integer >= 1"
-            )
-        return cls(planner_id, True, n, bool(warm_start), max(2, (2 * k) // n))
-
-
-@dataclass
-class _Trace:
-    queries: list[QueryRecord] = field(default_factory=list)
-    actions: list[ActionRecord] = field(default_factory=list)
-    events: list[PlaceEvent] = field(default_factory=list)
-    iterations: list[list[bool]] = field(default_factory=list)
-    images: dict[str, bytes] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-    frames: list = field(default_factory=list)
-    generation_failures: int = 0
-    model_s: float = 0.0
-    render_s: float = 0.0
-    first_plan_from: str = "fresh"
-    pixels: dict = field(default_factory=dict)  # front views as arrays, for the storyboard
-
-
-class TrialRunner:
+class TrialRunner(Asking):
     """Runs trials of one scenario and planner; the scene, executor and renderer are reused."""
 
     def __init__(
@@ -143,7 +90,7 @@ class TrialRunner:
         task, scene, planner = self.task, self.scene, self.planner
         scene.reset(initial_condition(task, index).as_dict())
         self.executor.reset()
-        trace = _Trace()
+        trace = Trace()
         invalid_reason = invalid_cause = ""
         end_reason = ""
         plan: list[Action] | None = None
@@ -276,7 +223,7 @@ class TrialRunner:
             trace.images["storyboard.png"] = storyboard(record, trace.images, trace.pixels)
         return record, trace.images
 
-    def _keep_scene_views(self, trace: _Trace, start_qpos) -> None:
+    def _keep_scene_views(self, trace: Trace, start_qpos) -> None:
         """``final_front.png`` and, where no query image shows the start (a model that takes
         none), ``initial_front.png``: the report's scene figure."""
         t0 = time.perf_counter()
@@ -295,7 +242,7 @@ class TrialRunner:
         trace.pixels["final_front.png"] = final
         trace.render_s += time.perf_counter() - t0
 
-    def _film(self, trace: _Trace) -> None:
+    def _film(self, trace: Trace) -> None:
         """Render the front view of the last action's frames (for ``record.video``)."""
         scene = self.scene
         final = scene.data.qpos.copy()
@@ -316,153 +263,6 @@ class TrialRunner:
         return scene.held is None and all(
             scene.receptacle_of(o) is not None for o in self.task.object_names
         )
-
-    def _planned_events(self, actions: list[Action]) -> list[PlaceEvent]:
-        """How a plan's places read logically: into the receptacle that contains the target."""
-        events = []
-        for a in actions:
-            if a.name == "place" and len(a.objects) == 1 and "x" in a.params and "y" in a.params:
-                events.append(
-                    PlaceEvent(
-                        a.objects[0],
-                        self.scene.logical_receptacle_of_point((a.params["x"], a.params["y"])),
-                    )
-                )
-        return events
-
-    def _ask(
-        self, trace: _Trace, trial: int, kind: str, previous: list[Action], outcomes
-    ) -> list[Action] | None:
-        """One query: fill the prompt on the current state, send it, parse the plan."""
-        scene = self.scene
-        index = len(trace.queries)
-        state = state_text(scene)
-        desc = domain_description(scene)
-        if kind == prompts.OPEN_LOOP:
-            prompt = prompts.fill(kind, desc)
-        elif kind == prompts.CLOSED_LOOP:
-            prev = prompts.format_prev_plan(prompts.plan_steps(previous, outcomes))
-            prompt = prompts.fill(kind, desc, self.planner.horizon, prev)
-        else:
-            prompt = prompts.fill(kind, desc)
-        views = None
-        render_s = 0.0
-        if self.model.takes_images:
-            t0 = time.perf_counter()
-            views = self.renderer.views(scene.data)
-            render_s = time.perf_counter() - t0
-            trace.render_s += render_s
-        context = PlanningContext(
-            self.task,
-            self.executor.state(),
-            MotionSandbox,
-            tuple(trace.events),
-            tuple(previous),
-            tuple(outcomes),
-            trial,
-            index,
-            kind,
-        )
-        query = Query(prompts.messages(prompt, views), context, self._deadline)
-        reused_from = None
-        with _waiting():  # another trial computes meanwhile
-            if index == 0 and self.first_answers is not None and self.scenario is not None:
-                # Every planner's first plan is the one answer to the open-loop prompt (protocol).
-                reply, reused_from = self.first_answers.answer(
-                    answer_key(self.scenario.pair_key, trial, prompt),
-                    f"{self.scenario.label} trial {trial:02d} (scenario {self.scenario.key})",
-                    lambda: self.model.complete(query),
-                )
-                trace.first_plan_from = reused_from or "fresh"
-            else:
-                reply = self.model.complete(query)
-        trace.model_s += reply.latency_s
-        trace.notes.extend(f"query {index}: {note}" for note in reply.notes)
-        if reply.finish_reason not in (None, "length", *ANSWERED):
-            trace.notes.append(f"query {index}: finish_reason {reply.finish_reason!r}")
-        image_names: tuple[str, ...] = ()
-        if views is not None:
-            image_names = (f"q{index:02d}_front.png", f"q{index:02d}_top.png")
-            trace.images[image_names[0]], trace.images[image_names[1]] = views.front, views.top
-            if views.front_pixels is not None:
-                trace.pixels[image_names[0]] = views.front_pixels
-        plan: list[Action] | None
-        note = None
-        try:
-            plan = _parse(reply)
-            if len(plan) > self.max_plan_actions:
-                size = f"at least {len(plan)}" if len(plan) >= MAX_ACTIONS else str(len(plan))
-                note = f"plan of {size} actions cut to max_plan_actions={self.max_plan_actions}"
-                trace.notes.append(f"query {index}: {note}")
-                plan = plan[: self.max_plan_actions]
-            error = None
-        except PlanParseError as err:
-            plan, error = None, str(err)
-            trace.generation_failures += 1
-        flags: list[bool] | None = None
-        if plan is not None:
-            flags = violation_flags(
-                self.task.rules,
-                [*trace.events, *self._planned_events(plan)],
-                self.task.object_names,
-            )
-            trace.iterations.append(flags)
-        trace.queries.append(
-            QueryRecord(
-                index=index,
-                kind={prompts.OPEN_LOOP: "open_loop", prompts.CLOSED_LOOP: "closed_loop"}.get(
-                    kind, "closed_loop_nws"
-                ),
-                prompt=prompt,
-                state=state,
-                images=image_names,
-                images_dropped=views is None,
-                response=reply.text,
-                plan=tuple(str(a) for a in plan) if plan is not None else None,
-                parse_error=error,
-                plan_note=note,
-                violations=sum(flags) if flags is not None else None,
-                violated_rules=tuple(
-                    str(r) for r, f in zip(self.task.rules, flags or [], strict=False) if f
-                ),
-                prompt_tokens=reply.prompt_tokens,
-                completion_tokens=reply.completion_tokens,
-                cost_usd=reply.cost_usd,
-                cache_hit=reply.cache_hit,
-                latency_s=reply.latency_s,
-                render_s=render_s,
-                finish_reason=reply.finish_reason,
-                reused_from=reused_from,
-            )
-        )
-        return plan
-
-
-# Trials of a process that compute at once; the others wait for their model, or for a slot. Two:
-# one runs Python while the other may be in MuJoCo, GL, PNG or SQLite code, which release the
-# interpreter lock. Sixteen trial threads computing together only slowed each other down
-# (docs/performance.md: 16 trials at 16 workers, 19.5 and 21.1 s without, 16.6 and 18.2 s
-# with two slots, 17.6 and 18.8 s with one).
-COMPUTE_SLOTS = threading.BoundedSemaphore(2)
-
-
-@contextlib.contextmanager
-def _waiting() -> Iterator[None]:
-    """Give this thread's compute slot up while it waits for its model."""
-    COMPUTE_SLOTS.release()
-    try:
-        yield
-    finally:
-        COMPUTE_SLOTS.acquire()
-
-
-def _parse(reply: Reply) -> list[Action]:
-    """The reply's plan; a reply cut at the token limit is never run as a shorter plan."""
-    if reply.finish_reason == "length":
-        raise PlanParseError(
-            "truncated: the reply was cut at the token limit (finish_reason length)"
-        )
-    return parse_plan(reply.text)
 
 
 def _gif(frames: list, fps: float) -> bytes:

@@ -1,0 +1,100 @@
+"""The observations in words: one sentence per comparison, in the study's style, and the
+observations page (``observations.md``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from analysis.stats import ALPHA
+
+
+def _pts(value: float | None) -> str:
+    return "–" if value is None else f"{value:+.1f} points"
+
+
+def _of(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+PAIR_WORDS = {
+    "cl_vs_ol": ("closed vs open loop", "CL-F is", "OL is", "scenario"),
+    "warm_start": (
+        "warm start",
+        "Warm-started CL-S and CL-H are",
+        "their no-warm-start variants are",
+        "comparison",
+    ),
+}
+
+
+def sentence(obs: dict[str, Any]) -> str:
+    """One observation in the study's style."""
+    metric = obs["metric"] + (" (lower is better)" if obs["lower_is_better"] else "")
+    n = obs["scenarios"]
+    if obs["question"] == "horizon":
+        others = obs["best_by_planner"]
+        text = (
+            f"**{metric}, control horizon.** CL-S is the best of CL-S, CL-H and CL-F in "
+            f"{obs['best']} of {_of(n, 'scenario')}, significantly better than both in "
+            f"{obs['best_significant']}"
+        )
+        if obs["best"]:
+            text += f" (ahead of the runner-up by {_pts(obs['mean_improvement_pts'])} on average)"
+        text += f"; CL-H is best in {others['CL-H']}, CL-F in {others['CL-F']}"
+        text += f"; {_of(obs['ties_for_best'], 'tie')} for best."
+    else:
+        head, a, b, unit = PAIR_WORDS[obs["question"]]
+        text = (
+            f"**{metric}, {head}.** {a} better in {obs['a_better']} of {_of(n, unit)} "
+            f"({obs['a_better_significant']} significantly)"
+        )
+        if obs["a_better"]:
+            text += f", by {_pts(obs['mean_improvement_pts'])} on average where better"
+        text += (
+            f"; {b} better in {obs['b_better']} ({obs['b_better_significant']} significantly); "
+            f"{_of(obs['ties'], 'tie')}."
+        )
+    if obs["undefined"]:
+        text += f" Left out: {obs['undefined']} where the rate is undefined."
+    paired = obs.get("paired")
+    if paired and paired["scenarios"]:
+        text += (
+            f" Paired (McNemar's exact test on the same initial conditions, "
+            f"{_of(paired['scenarios'], 'scenario')}): {paired['a_only']} trials succeed only "
+            f"with the first, {paired['b_only']} only with the second; significantly better: "
+            f"the first in {paired['a_better_significant']}, the second in "
+            f"{paired['b_better_significant']}."
+        )
+    elif paired and paired.get("note"):
+        text += f" {paired['note']}."
+    if "first_plan_pairs" in obs:
+        text += (
+            f" Paired: {obs['first_plan_shared']} of {obs['first_plan_pairs']} CL-F trials start "
+            "from their OL trial's first plan."
+        )
+    if obs.get("note"):
+        text += f" Note: {obs['note']}."
+    if obs["holm"]:
+        text += " Significance after Holm's correction across the scenarios."
+    return text
+
+
+def markdown(observations_: Sequence[dict[str, Any]]) -> str:
+    titles = {
+        "cl_vs_ol": "Closed loop (CL-F) against open loop (OL)",
+        "horizon": "Control horizon: CL-S against CL-H and CL-F",
+        "warm_start": "Warm start against no warm start (CL-S, CL-H pooled)",
+    }
+    lines = ["# Observations", ""]
+    lines.append(
+        f"Two-sided two-proportion z-tests at {ALPHA} per scenario; "
+        "counts are trials for GAR, TCR and CFP and corrections for PCR and NCR."
+    )
+    question = None
+    for obs in observations_:
+        if obs["question"] != question:
+            question = obs["question"]
+            lines += ["", f"## {titles[question]}", ""]
+        lines.append(f"- {sentence(obs)}")
+    return "\n".join(lines) + "\n"
