@@ -136,7 +136,7 @@ def _sample(
 
 
 @once
-def _verifier(task: TaskSpec):
+def _verifier(task: TaskSpec) -> tuple[Scene, MotionExecutor]:
     scene = Scene(task)
     return scene, MotionExecutor(scene)
 

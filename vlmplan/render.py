@@ -19,6 +19,8 @@ import numpy as np
 from vlmplan.concurrency import once
 
 if TYPE_CHECKING:
+    import mujoco
+
     from vlmplan.tasks.spec import TaskSpec
 
 
@@ -62,7 +64,7 @@ class SceneRenderer:
     """An off-screen renderer of a scene's model, used from the thread that made it (a GL
     context is current in one thread). Creating one costs about 0.45 s on software GL."""
 
-    def __init__(self, model, width: int = 640, height: int = 480) -> None:  # model: mujoco.MjModel
+    def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 480) -> None:
         configure_gl()
         import mujoco
 
@@ -81,11 +83,11 @@ class SceneRenderer:
         self._option.geomgroup[0] = 0  # collision geoms; the visual duplicates are in group 1
         self._option.sitegroup[:] = 0  # robosuite's grip-site markers
 
-    def render(self, data, camera: str) -> np.ndarray:
+    def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         self._renderer.update_scene(data, camera=camera, scene_option=self._option)
         return self._renderer.render()
 
-    def views(self, data) -> Views:
+    def views(self, data: mujoco.MjData) -> Views:
         front = self.render(data, "front")
         return Views(encode_png(front), encode_png(self.render(data, "top")), front)
 

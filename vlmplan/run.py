@@ -7,6 +7,7 @@ import json
 import logging
 import sys
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,8 @@ if TYPE_CHECKING:
     from vlmplan.tracking import Tracker
 
 log = logging.getLogger(__name__)
+# Called with each trial record and its images as the trial ends (the progress display).
+OnTrial = Callable[[TrialRecord, dict[str, bytes]], None]
 ALWAYS_STORED = ("motion.gif", "storyboard.png")  # each asked for by its own switch
 
 
@@ -65,7 +68,10 @@ def prepare_model(cfg: DictConfig) -> PlannerModel:
 
 
 def run_scenario(
-    cfg: DictConfig, out_dir: Path, model: PlannerModel | None = None, on_trial=None
+    cfg: DictConfig,
+    out_dir: Path,
+    model: PlannerModel | None = None,
+    on_trial: OnTrial | None = None,
 ) -> ScenarioResult:
     """Run the job's trials (those not yet recorded, unless ``rerun``), record each, and
     return the scenario's metrics over all of its recorded trials."""
@@ -105,7 +111,7 @@ def _run_trials(
     spec: PlannerSpec,
     scenario: Scenario,
     tracker: Tracker | None,
-    on_trial,
+    on_trial: OnTrial | None,
 ) -> ScenarioResult:
     name = scenario.label
     todo = list(range(cfg.trials))
@@ -315,7 +321,7 @@ class _progress:
 
 
 def format_metrics(m: ScenarioMetrics) -> str:
-    def f(v):
+    def f(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}"
 
     return (

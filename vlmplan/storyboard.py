@@ -10,9 +10,12 @@ import io
 import textwrap
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vlmplan.records import TrialRecord
+
+if TYPE_CHECKING:
+    from PIL import ImageFont
 
 FRAME_W, FRAME_H = 320, 240
 PAD = 8
@@ -23,7 +26,7 @@ MAX_PLAN_LINES = 4  # the plan's first actions shown per query
 
 
 @cache
-def _font(bold: bool = False):
+def _font(bold: bool = False) -> ImageFont.FreeTypeFont:
     import matplotlib
     from PIL import ImageFont
 

@@ -15,6 +15,7 @@ import os
 import random
 import threading
 import time
+from types import ModuleType
 from typing import Any
 
 from vlmplan.credentials import redact, register_secret
@@ -46,7 +47,7 @@ BACKOFF_MAX_S = 30.0
 MAX_COST_USD = 100.0  # likewise for the price of one request
 
 
-def import_litellm():
+def import_litellm() -> ModuleType:
     with _import_lock:
         os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
         os.environ.setdefault("LITELLM_LOG", "ERROR")
@@ -258,7 +259,9 @@ class LiteLLMModel:
             return min(after, self.retry_after_max_s)
         return min(BACKOFF_MAX_S, self.backoff_base_s * 2**attempt) * random.uniform(0.5, 1.5)
 
-    def _cost(self, litellm, response: Any, usage: tuple[int, int]) -> tuple[float, list[str]]:
+    def _cost(
+        self, litellm: ModuleType, response: Any, usage: tuple[int, int]
+    ) -> tuple[float, list[str]]:
         """The request's price: from the config's prices, else from litellm's table but only at
         the provider's own endpoint (a local server reached as ``openai/<name>`` is not
         OpenAI). Unknown is 0, with a note where a number was refused."""

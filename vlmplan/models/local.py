@@ -9,6 +9,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from vlmplan.models.base import ModelConfigError, Query, Reply, message_text
 
@@ -31,7 +32,7 @@ def shipped_gguf() -> Path:
 
 
 @functools.cache
-def _load(path: str):
+def _load(path: str) -> tuple[Any, Any]:  # the tokenizer and the model
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     from transformers import AutoModelForCausalLM, AutoTokenizer

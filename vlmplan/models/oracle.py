@@ -8,13 +8,15 @@ import hashlib
 import random
 import threading
 import time
+from collections.abc import Sequence
 
 import vlmplan
-from vlmplan.models.base import Query, Reply
+from vlmplan.models.base import PlanningContext, Query, Reply
 from vlmplan.models.cache import ResponseCache
 from vlmplan.models.oracle_search import OracleSearch
 from vlmplan.parsing import Action, render_plan
 from vlmplan.provenance import code_version
+from vlmplan.tasks.rules import PlaceEvent
 
 
 class OracleModel:
@@ -99,7 +101,7 @@ def _action(text: str) -> Action:
     return parse_plan(json.dumps({"Full Plan": [text]}))[0]
 
 
-def _state_key(task_id: str, state: bytes, events) -> bytes:
+def _state_key(task_id: str, state: bytes, events: Sequence[PlaceEvent]) -> bytes:
     return hashlib.sha256(
         task_id.encode() + state + repr([(e.obj, e.receptacle) for e in events]).encode()
     ).digest()
@@ -174,7 +176,7 @@ class NoisyOracleModel(OracleModel):
         return Reply(text, latency_s=time.perf_counter() - start)
 
 
-def _executed_count(ctx) -> int:
+def _executed_count(ctx: PlanningContext) -> int:
     """How many actions of the previous plan succeeded (a failed one is repeated)."""
     return sum(ok for ok, _ in ctx.previous_outcomes)
 

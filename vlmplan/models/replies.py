@@ -7,6 +7,7 @@ from __future__ import annotations
 import datetime
 import email.utils
 import math
+from types import ModuleType
 from typing import Any
 
 from vlmplan.credentials import redact
@@ -95,7 +96,7 @@ def content_of(response: Any) -> tuple[str, str | None]:
     return text, reason
 
 
-def fatal_errors(litellm) -> tuple[type[BaseException], ...]:
+def fatal_errors(litellm: ModuleType) -> tuple[type[BaseException], ...]:
     """What no retry fixes: 400 (a request the service rejects), 401, 403, 404, 422."""
     names = (
         "AuthenticationError",
@@ -107,17 +108,17 @@ def fatal_errors(litellm) -> tuple[type[BaseException], ...]:
     return error_types(litellm, names)
 
 
-def not_fatal_errors(litellm) -> tuple[type[BaseException], ...]:
+def not_fatal_errors(litellm: ModuleType) -> tuple[type[BaseException], ...]:
     """Bad requests that belong to one query, not to the configuration: the trial is invalid."""
     return error_types(litellm, ("ContextWindowExceededError", "ContentPolicyViolationError"))
 
 
-def error_types(litellm, names: tuple[str, ...]) -> tuple[type[BaseException], ...]:
+def error_types(litellm: ModuleType, names: tuple[str, ...]) -> tuple[type[BaseException], ...]:
     """The exception classes of these names that this litellm version has."""
     return tuple(getattr(litellm, n) for n in names if isinstance(getattr(litellm, n, None), type))
 
 
-def retryable_errors(litellm) -> tuple[type[BaseException], ...]:
+def retryable_errors(litellm: ModuleType) -> tuple[type[BaseException], ...]:
     names = (
         "RateLimitError",
         "Timeout",

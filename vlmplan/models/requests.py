@@ -7,6 +7,7 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
+from types import ModuleType
 from typing import Any
 
 
@@ -56,7 +57,7 @@ class _RequestThreads:
 REQUESTS = _RequestThreads()
 
 
-def completion_within(litellm, kwargs: dict[str, Any], seconds: float) -> Any:
+def completion_within(litellm: ModuleType, kwargs: dict[str, Any], seconds: float) -> Any:
     """``litellm.completion`` that returns within ``seconds`` in all (its own ``timeout`` bounds
     each wait for a byte, not the whole reply): a slower reply raises :class:`RequestDeadline`
     and its request is left to end on its own."""

@@ -4,6 +4,7 @@ vertical paths down to it, by batched IK (``MotionExecutor`` mixes it in)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -37,13 +38,17 @@ class Approach:
             yaws += [_wrap(b), _wrap(b + math.pi)]
         return yaws
 
-    def _approach_candidates(self, xyz: np.ndarray, yaws: list[float], q0: np.ndarray):
+    def _approach_candidates(
+        self, xyz: np.ndarray, yaws: list[float], q0: np.ndarray
+    ) -> _Candidates:
         """For each yaw that IK reaches: the vertical path from the grasp pose up to the travel
         height, as joint waypoints (bottom first), best candidate first."""
         poses = [top_down_pose(xyz, yaw) for yaw in yaws]
         return self._vertical_paths(poses, q0, xyz).map(lambda c: (yaws[c[0]], c[1]))
 
-    def _vertical_paths(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+    def _vertical_paths(
+        self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray
+    ) -> _Candidates:
         """IK above each pose (seeded from q0), then at levels down to the pose every
         VERTICAL_STEP, all in one batch seeded from the candidate's above solution moved
         along its vertical (``PandaKinematics.vertical_rates``), so the hand moves on a
@@ -61,7 +66,13 @@ class Approach:
 
         return _Candidates(first, more)
 
-    def _levels(self, low_poses, found, q0: np.ndarray, top_z: float) -> list:
+    def _levels(
+        self,
+        low_poses: list[np.ndarray],
+        found: list[tuple[int, np.ndarray]],
+        q0: np.ndarray,
+        top_z: float,
+    ) -> list:
         """The vertical paths of the candidates ``found`` (index, above solution), best first."""
         targets, seeds, owners = [], [], []
         along = self.kin.vertical_rates(np.stack([q for _, q in found]))
@@ -140,7 +151,9 @@ class Approach:
             path = np.insert(path, bad + 1, sol.q, axis=0)
         return None
 
-    def _above_solutions(self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray):
+    def _above_solutions(
+        self, low_poses: list[np.ndarray], q0: np.ndarray, xyz: np.ndarray
+    ) -> tuple[list[tuple[int, np.ndarray]], Callable[[], list[tuple[int, np.ndarray]]] | None]:
         """IK above each pose, at the travel height, or just above the pose where that fails:
         the solutions found, and where some rows are still unsolved, a function that solves
         them (``None`` otherwise).
@@ -170,7 +183,9 @@ class Approach:
                 self._above_z_used = z
                 pending = np.setdiff1d(np.arange(len(low_poses)), turnable[quick.ok])
 
-                def rest(pending=pending, stacked=stacked) -> list[tuple[int, np.ndarray]]:
+                def rest(
+                    pending: np.ndarray = pending, stacked: np.ndarray = stacked
+                ) -> list[tuple[int, np.ndarray]]:
                     sol = self.kin.solve(
                         stacked[pending], self.kin.turned_seeds(stacked[pending], q0)
                     )

@@ -8,6 +8,8 @@ chain, the same way, in NumPy (about 4x faster per call); tests check it against
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
@@ -31,7 +33,7 @@ class NumpyChain:
         self._pre_r = self._pre[:, :3, :3].copy()
 
     @classmethod
-    def of_chain(cls, chain) -> NumpyChain:
+    def of_chain(cls, chain: Any) -> NumpyChain:
         """The arrays of a ``pytorch_kinematics.SerialChain``."""
         offsets = chain._static_offsets.detach().cpu().numpy().astype(np.float64)
         types = chain.joint_type_indices.cpu().numpy()

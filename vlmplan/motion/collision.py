@@ -251,7 +251,9 @@ class CollisionWorld(MoverBounds):
         m.geom_margin[:] = self.physics_margin
         m.body_contype[:], m.body_conaffinity[:], m.body_margin[:] = bodies
 
-    def _body_values(self, contype, conaffinity, margin):
+    def _body_values(
+        self, contype: np.ndarray, conaffinity: np.ndarray, margin: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """MuJoCo's broad phase filters body pairs by per-body bits and margins that the
         compiler derived from the geoms (an OR of their bits, the largest margin): they must be
         derived again from the geoms' values set for checking, or pairs within a margin set at

@@ -143,7 +143,7 @@ class MotionExecutor(Approach, Sweep, Release):
         return self._run(lambda: self._place(obj, float(x), float(y), float(theta)))
 
     # -- the frame around every action ---------------------------------------------------------
-    def _run(self, body) -> ActionOutcome:
+    def _run(self, body: Callable[[], tuple[str, float]]) -> ActionOutcome:
         start = time.perf_counter()
         snap = self.scene.snapshot()
         grip = self.grip
@@ -189,7 +189,7 @@ class MotionExecutor(Approach, Sweep, Release):
         assert last is not None
         raise last
 
-    def _restore(self, snap, grip: _Grip | None) -> None:
+    def _restore(self, snap: tuple[np.ndarray, np.ndarray, str | None], grip: _Grip | None) -> None:
         self.world.physics_mode()
         self.scene.restore(snap)
         self.grip = grip
@@ -233,7 +233,9 @@ class MotionExecutor(Approach, Sweep, Release):
         )
         return f"picked {obj}", plan.duration + GRIPPER_ACTUATION_S
 
-    def _pick_motion(self, obj, q0, vertical, half_open, suction) -> _Plan:
+    def _pick_motion(
+        self, obj: str, q0: np.ndarray, vertical: np.ndarray, half_open: float, suction: bool
+    ) -> _Plan:
         scene = self.scene
         plan = _Plan()
         scene.set_fingers(half_open)
@@ -323,11 +325,21 @@ class MotionExecutor(Approach, Sweep, Release):
         self.grip = grip
         self._carry()
 
-    def _release_candidates(self, candidates, q0: np.ndarray):
+    def _release_candidates(
+        self, candidates: list[tuple[np.ndarray, np.ndarray]], q0: np.ndarray
+    ) -> _Candidates:
         found = self._vertical_paths([tcp for _, tcp in candidates], q0, candidates[0][1][:3, 3])
         return found.map(lambda c: (candidates[c[0]][0], c[1]))
 
-    def _place_motion(self, obj, q0, vertical, obj_target, x, y) -> _Plan:
+    def _place_motion(
+        self,
+        obj: str,
+        q0: np.ndarray,
+        vertical: np.ndarray,
+        obj_target: np.ndarray,
+        x: float,
+        y: float,
+    ) -> _Plan:
         scene = self.scene
         grip = self.grip
         assert grip is not None

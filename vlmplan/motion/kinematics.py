@@ -13,6 +13,7 @@ import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from vlmplan.tasks.scene import (
     compiled_model,
     scene_xml,
 )
+
+if TYPE_CHECKING:
+    import pytorch_kinematics as pk
 
 POS_TOL = 5e-4  # m (the tests ask IK and MuJoCo to agree within 1 mm)
 ROT_TOL = 4e-3  # rad (and 0.01 rad)
@@ -72,7 +76,7 @@ class PandaKinematics:
         self.base_rot = data.xmat[base].reshape(3, 3).copy()
 
     @functools.cached_property
-    def chain(self):  # -> pytorch_kinematics.SerialChain
+    def chain(self) -> pk.SerialChain:
         """The pytorch-kinematics chain itself (built on first use: the tests compare with it)."""
         return _torch_chain(self.task)
 
@@ -149,7 +153,9 @@ class PandaKinematics:
         return IKResult(q, done, pos_err, rot_err)
 
     @staticmethod
-    def _dls_step(jac, err, eye, toward_seed):
+    def _dls_step(
+        jac: np.ndarray, err: np.ndarray, eye: np.ndarray, toward_seed: np.ndarray
+    ) -> np.ndarray:
         """Damped least-squares step on the task, plus a pull towards the seed in the null
         space: of the redundant Panda's many solutions, the one near the seed (continuity).
         ``err`` is (B, 6, 2) with the task error in column 0; column 1 is scratch."""
@@ -268,7 +274,7 @@ def cache_home() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vlmplan"
 
 
-def _torch_chain(task: TaskSpec):  # -> pytorch_kinematics.SerialChain
+def _torch_chain(task: TaskSpec) -> pk.SerialChain:
     import pytorch_kinematics as pk
     import torch
 

@@ -4,7 +4,9 @@ grip on a held object, a planned motion, candidates best first; and the frame ma
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -55,11 +57,16 @@ class _Candidates:
     """Motion candidates best first: ``first``, then, only if asked for after those (they all
     failed), the ones ``more`` computes."""
 
-    def __init__(self, first: list, more=None, convert=None) -> None:
+    def __init__(
+        self,
+        first: list[Any],
+        more: Callable[[], list[Any]] | None = None,
+        convert: Callable[[Any], Any] | None = None,
+    ) -> None:
         self.first, self._more, self._convert = first, more, convert or (lambda c: c)
         self._rest: list | None = None if more is not None else []
 
-    def map(self, convert) -> _Candidates:
+    def map(self, convert: Callable[[Any], Any]) -> _Candidates:
         inner = self._convert
         mapped = _Candidates(self.first, self._more, lambda c: convert(inner(c)))
         mapped._rest = self._rest
@@ -74,7 +81,7 @@ class _Candidates:
     def __bool__(self) -> bool:
         return bool(self.first) or bool(self._late())
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[Any]:
         for c in self.first:
             yield self._convert(c)
         for c in self._late():

@@ -79,7 +79,12 @@ class Asking:
         return events
 
     def _ask(
-        self, trace: Trace, trial: int, kind: str, previous: list[Action], outcomes
+        self,
+        trace: Trace,
+        trial: int,
+        kind: str,
+        previous: list[Action],
+        outcomes: list[tuple[bool, str]],
     ) -> list[Action] | None:
         """One query: fill the prompt on the current state, send it, parse the plan."""
         scene = self.scene

@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 import time
 
+import numpy as np
+
 from vlmplan.conditions import initial_condition
 from vlmplan.credentials import redact
 from vlmplan.metrics import trial_metrics, violation_flags
@@ -223,7 +225,7 @@ class TrialRunner(Asking):
             trace.images["storyboard.png"] = storyboard(record, trace.images, trace.pixels)
         return record, trace.images
 
-    def _keep_scene_views(self, trace: Trace, start_qpos) -> None:
+    def _keep_scene_views(self, trace: Trace, start_qpos: np.ndarray) -> None:
         """``final_front.png`` and, where no query image shows the start (a model that takes
         none), ``initial_front.png``: the report's scene figure."""
         t0 = time.perf_counter()

@@ -63,7 +63,9 @@ def plate_model(rec: Plate, segments: int = 24) -> CompositeObject:
     return _fixed_composite(rec.name, (r + w, r + w, h / 2), geoms, shift_z=-h / 2)
 
 
-def _fixed_composite(name: str, half_size, geoms, shift_z: float) -> CompositeObject:
+def _fixed_composite(
+    name: str, half_size: tuple[float, float, float], geoms: list[tuple], shift_z: float
+) -> CompositeObject:
     types, sizes, locs, quats, names, rgbas = [], [], [], [], [], []
     for g in geoms:
         gname, size, pos, rgba = g[:4]

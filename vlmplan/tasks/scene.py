@@ -11,12 +11,16 @@ import logging
 import sys
 import types
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vlmplan.concurrency import once
 from vlmplan.tasks import layout
 from vlmplan.tasks.spec import ObjectSpec, Receptacle, TaskSpec
+
+if TYPE_CHECKING:
+    import mujoco
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +115,7 @@ def _camera_poses() -> list[tuple[str, tuple[float, float, float], tuple[float, 
 
 
 @once
-def compiled_model(task: TaskSpec):  # -> mujoco.MjModel
+def compiled_model(task: TaskSpec) -> mujoco.MjModel:
     import mujoco
 
     return mujoco.MjModel.from_xml_string(scene_xml(task))
