@@ -32,7 +32,7 @@ def test_main_command_runs_a_scenario(tmp_path):
     scenario = json.loads((tmp_path / "run" / "scenario.json").read_text())
     assert scenario["n_valid"] == 2 and scenario["budget"] == 14
     trial = json.loads((tmp_path / "run" / "trials" / "01" / "trial.json").read_text())
-    assert trial["trial"] == 1 and trial["valid"] and trial["queries"][0]["kind"] == "open_loop"
+    assert trial["trial"] == 1 and trial["valid"] and trial["queries"][0]["template"] == "open_loop"
 
 
 def test_main_command_rejects_a_missing_key_before_any_trial(tmp_path):

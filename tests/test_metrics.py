@@ -152,3 +152,21 @@ def test_record_round_trips_through_json(tmp_path):
     assert back == r
     with pytest.raises(dataclasses.FrozenInstanceError):
         r.valid = False  # type: ignore[misc]
+
+
+def test_a_trial_json_written_before_a_field_was_renamed_still_reads(tmp_path):
+    import json
+
+    from vlmplan.records import QueryRecord
+
+    query = QueryRecord(
+        index=0, template="closed_loop_nws", prompt="p", state="s", images=(), images_dropped=True,
+        response="r", plan=None, parse_error="x", plan_note=None, violations=None,
+        violated_rules=(), prompt_tokens=1, completion_tokens=2, cost_usd=0.0, cache_hit=False,
+        latency_s=0.1, render_s=0.0,
+    )  # fmt: skip
+    record = dataclasses.replace(_record(), queries=(query,))
+    data = json.loads(record.to_json())
+    assert data["queries"][0]["template"] == "closed_loop_nws"
+    data["queries"][0]["kind"] = data["queries"][0].pop("template")  # as trial.json had it
+    assert TrialRecord.from_dict(data) == record

@@ -20,7 +20,7 @@ RETRIED_CAUSES = ("service", "internal")
 @dataclass(frozen=True)
 class QueryRecord:
     index: int
-    kind: str  # "open_loop", "closed_loop" or "closed_loop_nws"
+    template: str  # the prompt it filled: "open_loop", "closed_loop" or "closed_loop_nws"
     prompt: str
     state: str  # the state text before the query
     images: tuple[str, ...]  # artifact names of the PNGs sent ("" where dropped)
@@ -125,7 +125,8 @@ class TrialRecord:
     def from_dict(cls, data: dict[str, Any]) -> TrialRecord:
         data = dict(data)
         data["queries"] = tuple(
-            QueryRecord(**_tuples(q, ("images", "plan", "violated_rules"))) for q in data["queries"]
+            QueryRecord(**_tuples(_renamed(q), ("images", "plan", "violated_rules")))
+            for q in data["queries"]
         )
         data["actions"] = tuple(ActionRecord(**a) for a in data["actions"])
         m = dict(data["metrics"])
@@ -138,6 +139,15 @@ class TrialRecord:
 
     def write(self, path: Path) -> None:
         write_atomic(path, self.to_json())
+
+
+# Fields of trial.json renamed since it was first written: old name -> new.
+RENAMED_QUERY_FIELDS = {"kind": "template"}
+
+
+def _renamed(query: dict[str, Any]) -> dict[str, Any]:
+    """A query record as a trial.json of any version has it, in today's field names."""
+    return {RENAMED_QUERY_FIELDS.get(k, k): v for k, v in query.items()}
 
 
 def _tuples(d: dict, keys: tuple[str, ...]) -> dict:

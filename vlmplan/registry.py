@@ -19,14 +19,14 @@ class UnknownIdError(KeyError):
 class Registry(Generic[T]):
     """Maps stable ids to components, with a helpful error for an unknown id."""
 
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
+    def __init__(self, noun: str) -> None:
+        self.noun = noun  # what the registry holds, for its messages: "task"
         self._items: dict[str, T] = {}
 
     def register(self, name: str) -> Callable[[T], T]:
         def decorator(item: T) -> T:
             if name in self._items and self._items[name] is not item:
-                raise ValueError(f"{self.kind} {name!r} is registered twice")
+                raise ValueError(f"{self.noun} {name!r} is registered twice")
             self._items[name] = item
             return item
 
@@ -39,7 +39,7 @@ class Registry(Generic[T]):
             known = ", ".join(sorted(self._items))
             close = difflib.get_close_matches(name, self._items, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise UnknownIdError(f"unknown {self.kind} {name!r}; known: {known}.{hint}") from None
+            raise UnknownIdError(f"unknown {self.noun} {name!r}; known: {known}.{hint}") from None
 
     def __contains__(self, name: object) -> bool:
         return name in self._items

@@ -64,7 +64,7 @@ HORIZON_LETTERS = {"full": "F", "half": "H", "short": "S"}
 class Scenario:
     """One scenario: labels for people, a key for the store."""
 
-    env: str
+    task: str  # the task id (the ``env`` of the config and the records)
     model_label: str
     planner_label: str
     key: str  # 16 hex digits, stable across processes and machines
@@ -72,7 +72,7 @@ class Scenario:
 
     @property
     def label(self) -> str:
-        return f"{self.env}/{self.model_label}/{self.planner_label}"
+        return f"{self.task}/{self.model_label}/{self.planner_label}"
 
 
 def planner_label(kind: str, horizon: str | int | None, warm_start: bool) -> str:
@@ -146,7 +146,7 @@ def scenario_of(cfg: DictConfig) -> Scenario:
     pair_key = _digest({"env": env, "model": model, "settings": settings})
     planner_part = {"kind": kind, "horizon": horizon, "warm_start": warm}
     return Scenario(
-        env=env,
+        task=env,
         model_label=model_label(OmegaConf.to_container(cfg.model, resolve=True)),  # type: ignore[arg-type]
         planner_label=planner_label(kind, horizon, warm),
         key=_digest({"pair": pair_key, "planner": planner_part}),

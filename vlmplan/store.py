@@ -121,19 +121,42 @@ def transient(err: BaseException) -> bool:
     return False
 
 
-def retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
-    """Retry an MLflow call on a known-transient failure, with jittered back-off (at most
-    about 25 s of waiting in all); anything else, or the last failure, raises at once."""
-    for attempt in range(attempts):
+def retry(
+    what: str,
+    fn: Callable[[], T],
+    is_transient: Callable[[BaseException], bool],
+    *,
+    attempts: int | None = None,
+    within_s: float | None = None,
+    first_delay_s: float = 0.05,
+    max_delay_s: float = 5.0,
+) -> T:
+    """Call ``fn`` until it returns; a failure ``is_transient`` names is retried after a
+    jittered, doubling delay, until ``attempts`` calls or ``within_s`` seconds are spent (the
+    last failure then raises). Any other failure raises at once."""
+    start = time.monotonic()
+    attempt = 0
+    while True:
         try:
             return fn()
         except Exception as err:
-            if not transient(err) or attempt == attempts - 1:
+            attempt += 1
+            spent = time.monotonic() - start
+            if (
+                not is_transient(err)
+                or (attempts is not None and attempt >= attempts)
+                or (within_s is not None and spent >= within_s)
+            ):
                 raise
-            delay = min(5.0, 0.05 * 2**attempt) * (0.5 + random.random())
+            delay = min(max_delay_s, first_delay_s * 2 ** (attempt - 1)) * (0.5 + random.random())
             log.debug("%s: %s; retrying in %.2f s", what, err, delay)
             time.sleep(delay)
-    raise AssertionError("unreachable")
+
+
+def retrying(what: str, fn: Callable[[], T], attempts: int = 12) -> T:
+    """Retry an MLflow call on a known-transient failure (:func:`transient`), with jittered
+    back-off (at most about 25 s of waiting in all)."""
+    return retry(what, fn, transient, attempts=attempts)
 
 
 def check_store(uri: str, timeout_s: float = 5.0) -> None:

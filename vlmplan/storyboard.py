@@ -40,7 +40,7 @@ def _panels(record: TrialRecord, images: dict[str, bytes]) -> list[tuple[bytes |
     panels = []
     for q in record.queries:
         lines: list[tuple[str, str, bool]] = [
-            (f"query {q.index + 1}: {q.kind.replace('_', ' ')}", "black", True)
+            (f"query {q.index + 1}: {q.template.replace('_', ' ')}", "black", True)
         ]
         if q.plan is None:
             reason = q.parse_error or "no plan"

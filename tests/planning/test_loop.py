@@ -71,7 +71,7 @@ def test_horizon_two_replans_every_two_actions(oracle):
     record, _ = TrialRunner(TASK, model, spec(horizon=2)).run(0)
     assert record.valid and record.metrics.task_completed
     assert [a.query for a in record.actions] == [i // 2 for i in range(14)]
-    assert [q.kind for q in record.queries] == ["open_loop"] + ["closed_loop"] * 6
+    assert [q.template for q in record.queries] == ["open_loop"] + ["closed_loop"] * 6
     assert record.end_reason == "goal achieved"
 
 
@@ -135,7 +135,7 @@ def test_no_warm_start_prompts_omit_the_previous_plan(oracle):
     model = Scripted(oracle_answer(oracle))
     record, _ = TrialRunner(TASK, model, spec(horizon=2, warm=False)).run(0)
     for q in record.queries[1:]:
-        assert q.kind == "closed_loop_nws"
+        assert q.template == "closed_loop_nws"
         assert "previously generated" not in q.prompt and "executed: success" not in q.prompt
         assert q.prompt == prompts.fill(
             prompts.CLOSED_LOOP_NWS, TASK.description().rstrip("\n") + "\n\n" + q.state

@@ -14,7 +14,7 @@ def test_show_writes_two_views_and_state(task, tmp_path):
     assert (
         main(
             [
-                "--env",
+                "--task",
                 task,
                 "--trial",
                 "4",

@@ -73,7 +73,7 @@ class PlanningContext:
     previous_outcomes: tuple[tuple[bool, str], ...]
     trial: int
     query_index: int
-    kind: str
+    template: str  # the prompt asked (``planning.prompts``: open loop, closed loop, no warm start)
 
 
 @dataclass(frozen=True)

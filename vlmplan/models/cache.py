@@ -10,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import logging
-import random
 import sqlite3
 import time
 from collections.abc import Callable, Iterator
@@ -19,9 +17,8 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from vlmplan.models.base import PlannerModel, Query, Reply
-from vlmplan.store import file_lock, sqlite_busy
+from vlmplan.store import file_lock, retry, sqlite_busy
 
-log = logging.getLogger(__name__)
 T = TypeVar("T")
 BUSY_TIMEOUT_S = 60.0
 
@@ -46,6 +43,10 @@ def connect(path: Path) -> Iterator[sqlite3.Connection]:
         db.close()
 
 
+def _busy(err: BaseException) -> bool:
+    return isinstance(err, sqlite3.OperationalError) and sqlite_busy(err)
+
+
 def request_key(model: str, endpoint: str | None, request: dict[str, Any]) -> str:
     blob = json.dumps(
         {"model": model, "endpoint": endpoint or "", "request": request}, sort_keys=True
@@ -66,19 +67,22 @@ class ResponseCache:
         return connect(self.path)
 
     def _run(self, operation: Callable[[sqlite3.Connection], T]) -> T:
-        """Run on a fresh connection; a lock that outlasts the busy timeout is retried too."""
-        deadline = time.monotonic() + 4 * BUSY_TIMEOUT_S
-        while True:
-            try:
-                with self._connect() as db:
-                    return operation(db)
-            except sqlite3.OperationalError as err:
-                if not sqlite_busy(err):
-                    raise
-                if time.monotonic() > deadline:
-                    raise
-                log.debug("response cache busy (%s); retrying", err)
-                time.sleep(random.uniform(0.05, 0.5))
+        """Run on a fresh connection; a lock that outlasts the busy timeout (or that SQLite
+        reports at once, as when a reader must become a writer) is retried, for up to four
+        busy timeouts in all."""
+
+        def attempt() -> T:
+            with self._connect() as db:
+                return operation(db)
+
+        return retry(
+            "response cache",
+            attempt,
+            _busy,
+            within_s=4 * BUSY_TIMEOUT_S,
+            first_delay_s=0.05,
+            max_delay_s=0.5,
+        )
 
     def get(self, key: str) -> dict[str, Any] | None:
         row = self._run(

@@ -82,7 +82,7 @@ class Asking:
         self,
         trace: Trace,
         trial: int,
-        kind: str,
+        template: str,
         previous: list[Action],
         outcomes: list[tuple[bool, str]],
     ) -> list[Action] | None:
@@ -91,13 +91,13 @@ class Asking:
         index = len(trace.queries)
         state = state_text(scene)
         desc = domain_description(scene)
-        if kind == prompts.OPEN_LOOP:
-            prompt = prompts.fill(kind, desc)
-        elif kind == prompts.CLOSED_LOOP:
+        if template == prompts.OPEN_LOOP:
+            prompt = prompts.fill(template, desc)
+        elif template == prompts.CLOSED_LOOP:
             prev = prompts.format_prev_plan(prompts.plan_steps(previous, outcomes))
-            prompt = prompts.fill(kind, desc, self.planner.horizon, prev)
+            prompt = prompts.fill(template, desc, self.planner.horizon, prev)
         else:
-            prompt = prompts.fill(kind, desc)
+            prompt = prompts.fill(template, desc)
         views = None
         render_s = 0.0
         if self.model.takes_images:
@@ -114,7 +114,7 @@ class Asking:
             tuple(outcomes),
             trial,
             index,
-            kind,
+            template,
         )
         query = Query(prompts.messages(prompt, views), context, self._deadline)
         reused_from = None
@@ -163,8 +163,8 @@ class Asking:
         trace.queries.append(
             QueryRecord(
                 index=index,
-                kind={prompts.OPEN_LOOP: "open_loop", prompts.CLOSED_LOOP: "closed_loop"}.get(
-                    kind, "closed_loop_nws"
+                template={prompts.OPEN_LOOP: "open_loop", prompts.CLOSED_LOOP: "closed_loop"}.get(
+                    template, "closed_loop_nws"
                 ),
                 prompt=prompt,
                 state=state,

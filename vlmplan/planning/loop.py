@@ -161,8 +161,8 @@ class TrialRunner(Asking):
                     end_reason = "query budget spent"
                     break
                 assert replan
-                kind = prompts.CLOSED_LOOP if planner.warm_start else prompts.CLOSED_LOOP_NWS
-                plan = self._ask(trace, index, kind, plan, outcomes)
+                template = prompts.CLOSED_LOOP if planner.warm_start else prompts.CLOSED_LOOP_NWS
+                plan = self._ask(trace, index, template, plan, outcomes)
         except ModelFatalError:
             raise  # no trial can run as configured: the job stops
         except ModelServiceError as err:

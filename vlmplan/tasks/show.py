@@ -1,6 +1,6 @@
 """Write the two views and the state text of one initial condition.
 
-python -m vlmplan.tasks.show --env cube_easy --trial 0 --out DIR
+python -m vlmplan.tasks.show --task cube_easy --trial 0 --out DIR
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from vlmplan.tasks.scene import Scene
 from vlmplan.tasks.state_text import domain_description
 
 
-def show(env: str, trial: int, out: Path, width: int = 640, height: int = 480) -> list[Path]:
-    task = get_task(env)
+def show(task_id: str, trial: int, out: Path, width: int = 640, height: int = 480) -> list[Path]:
+    task = get_task(task_id)
     condition = initial_condition(task, trial)
     scene = Scene(task)
     scene.reset(condition.as_dict())
@@ -26,7 +26,7 @@ def show(env: str, trial: int, out: Path, width: int = 640, height: int = 480) -
     views = renderer.views(scene.data)
     renderer.close()
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"{env}_{trial:02d}"
+    stem = f"{task_id}_{trial:02d}"
     written = []
     for name, png in views.as_dict().items():
         path = out / f"{stem}_{name}.png"
@@ -42,14 +42,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m vlmplan.tasks.show", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--env", required=True, help="task id, e.g. cube_easy")
+    parser.add_argument(
+        "--task",
+        "--env",
+        dest="task",
+        required=True,
+        help="task id (the env group's), e.g. cube_easy",
+    )
     parser.add_argument("--trial", type=int, default=0, help="initial condition, 0 to 49")
     parser.add_argument("--out", type=Path, required=True, help="directory to write into")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     args = parser.parse_args(argv)
     try:
-        for path in show(args.env, args.trial, args.out, args.width, args.height):
+        for path in show(args.task, args.trial, args.out, args.width, args.height):
             print(path)
     except (UnknownIdError, TrialIndexError) as err:
         print(f"error: {err}", file=sys.stderr)
