@@ -135,7 +135,11 @@ def test_at_most_two_trials_compute_at_once_and_waits_still_overlap(
             f"cache.dir={tmp_path / f'cache{workers}'}",
         )
         start = time.perf_counter()
-        result = run_scenario(cfg, tmp_path / f"job{workers}", SlowOracle({"id": "oracle"}))
+        result = run_scenario(
+            cfg,
+            tmp_path / f"job{workers}",
+            SlowOracle(id="oracle", trial_timeout=1800.0, timeout=120.0, num_retries=4),
+        )
         walls[workers] = time.perf_counter() - start
         assert result.metrics.n_valid == 6
     assert most[0] == 2, most[0]

@@ -96,14 +96,15 @@ def _preset(model_id: str, target: str | None) -> dict[str, Any]:
     whose ``_target_`` built the model."""
     from vlmplan.models.configs import SCHEMAS
 
-    schema = next((s for s in SCHEMAS.values() if s._target_ == target), None)
-    merged = OmegaConf.structured(schema) if schema is not None else OmegaConf.create()
     path = CONF_DIR / "model" / f"{model_id}.yaml"
-    if path.exists():
-        preset = OmegaConf.load(path)
-        assert isinstance(preset, DictConfig)
-        preset.pop("defaults", None)
-        merged = OmegaConf.merge(merged, preset)
+    preset = OmegaConf.load(path) if path.exists() else OmegaConf.create()
+    assert isinstance(preset, DictConfig)
+    named = [d for d in preset.pop("defaults", []) if isinstance(d, str) and d in SCHEMAS]
+    schema = next((s for s in SCHEMAS.values() if s._target_ == target), None)
+    if schema is None and named:  # a model config without its _target_: the preset's schema
+        schema = SCHEMAS[named[0]]
+    base = OmegaConf.structured(schema) if schema is not None else OmegaConf.create()
+    merged = OmegaConf.merge(base, preset)
     data = OmegaConf.to_container(merged, resolve=False, throw_on_missing=False)
     assert isinstance(data, dict)
     return {str(k): v for k, v in data.items()}

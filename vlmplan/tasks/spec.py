@@ -34,7 +34,10 @@ class Shape:
         return None if self.round else 1
 
     def hull_points(self, size: Size, n: int) -> np.ndarray:
-        """Points in the object's frame whose convex hull contains the object (conservative)."""
+        """Points in the object's frame whose convex hull bounds the object: exactly for boxes
+        and cylinders, and for round solids on every axis and in the footprint; between a pole
+        and its nearest ring the solid passes the hull by up to 0.9 mm (2.2 mm for the banana's
+        capsule), since the rings are inflated sideways only (``tests/tasks/test_spec.py``)."""
         raise NotImplementedError
 
     def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
@@ -184,8 +187,8 @@ class ObjectSpec:
         return self.geometry.footprint_radius(self.size)
 
     def hull_points(self, n: int = 24) -> np.ndarray:
-        """Points in the object's frame whose convex hull contains the object (conservative).
-        Computed once per object and size; the array is read-only."""
+        """Points in the object's frame whose convex hull bounds the object
+        (:meth:`Shape.hull_points`). Computed once per object and size; read-only."""
         return _hull_points(self, n)
 
 
