@@ -95,6 +95,21 @@ class Reply:
     finish_reason: str | None = None  # as the service reported it; None where it has none
 
 
+class ModelBase:
+    """What every model is built with (:class:`~vlmplan.models.configs.ModelSchema`): its id,
+    the trial's time limit, and the request settings (a model that sends no request has
+    nothing to time out or retry). A model's constructor takes its own fields and hands these
+    on as ``**common``."""
+
+    takes_images: bool = False
+
+    def __init__(self, *, id: str, trial_timeout: float, timeout: float, num_retries: int) -> None:
+        self.id = id
+        self.trial_timeout = float(trial_timeout)
+        self.timeout = float(timeout)
+        self.num_retries = int(num_retries)
+
+
 class PlannerModel(Protocol):
     id: str
     takes_images: bool

@@ -20,6 +20,7 @@ from typing import Any
 
 from vlmplan.credentials import redact, register_secret
 from vlmplan.models.base import (
+    ModelBase,
     ModelConfigError,
     ModelFatalError,
     ModelServiceError,
@@ -58,19 +59,15 @@ def import_litellm() -> ModuleType:
         return litellm
 
 
-class LiteLLMModel:
+class LiteLLMModel(ModelBase):
     """One litellm model string (``provider/model``), optionally at ``api_base``."""
 
     def __init__(
         self,
         *,
-        id: str,
-        trial_timeout: float,
         name: str | None,
         api_base: str | None,
         api_key_env: str | None,
-        timeout: float,
-        num_retries: int,
         backoff_base_s: float,
         retry_budget_s: float,
         retry_after_max_s: float,
@@ -79,11 +76,11 @@ class LiteLLMModel:
         max_tokens: int,
         thinking_budget: int | None,
         images: bool,
+        **common: Any,
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.LiteLLMConfig`, which holds their
-        defaults."""
-        self.id = id
-        self.trial_timeout = float(trial_timeout)
+        defaults (``timeout`` and ``num_retries`` are among the common ones)."""
+        super().__init__(**common)
         self.name = name
         if not self.name:
             raise ModelConfigError(f"model={self.id} needs model.name=<litellm model string>")
@@ -91,8 +88,6 @@ class LiteLLMModel:
         self.api_key_env = api_key_env
         if self.api_key_env:  # its value is a key whatever the variable's name: never written
             register_secret(os.environ.get(self.api_key_env))
-        self.timeout = float(timeout)
-        self.num_retries = int(num_retries)
         self.temperature = float(temperature)
         self.max_tokens = int(max_tokens)
         self.thinking_budget = int(thinking_budget) if thinking_budget is not None else None

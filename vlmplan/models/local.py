@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vlmplan.models.base import ModelConfigError, Query, Reply, message_text
+from vlmplan.models.base import ModelBase, ModelConfigError, Query, Reply, message_text
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
 _lock = threading.Lock()
@@ -44,25 +44,16 @@ def _load(path: str) -> tuple[Any, Any]:  # the tokenizer and the model
     return tokenizer, model
 
 
-class SmolLM2Model:
+class SmolLM2Model(ModelBase):
     takes_images = False
 
     def __init__(
-        self,
-        *,
-        id: str,
-        trial_timeout: float,
-        timeout: float,
-        num_retries: int,
-        model_path: str | None,
-        max_tokens: int,
-        images: bool,
+        self, *, model_path: str | None, max_tokens: int, images: bool, **common: Any
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.SmolLM2Config`."""
+        super().__init__(**common)
         if images:
-            raise ModelConfigError(f"model={id} is text only: model.images must be false")
-        self.id = id
-        self.trial_timeout = float(trial_timeout)
+            raise ModelConfigError(f"model={self.id} is text only: model.images must be false")
         self.path = model_path
         self.max_new_tokens = int(max_tokens)
 

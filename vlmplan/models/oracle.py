@@ -9,9 +9,10 @@ import random
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import vlmplan
-from vlmplan.models.base import PlanningContext, Query, Reply
+from vlmplan.models.base import ModelBase, PlanningContext, Query, Reply
 from vlmplan.models.cache import ResponseCache
 from vlmplan.models.oracle_search import OracleSearch
 from vlmplan.parsing import Action, render_plan
@@ -19,17 +20,15 @@ from vlmplan.provenance import code_version
 from vlmplan.tasks.rules import PlaceEvent
 
 
-class OracleModel:
+class OracleModel(ModelBase):
     """Reads the task's rules and the scene (never the prompt), searches for an order that
     satisfies every rule and placements the motion planner accepts, and answers with the plan."""
 
     takes_images = False
 
-    def __init__(self, *, id: str, trial_timeout: float, timeout: float, num_retries: int) -> None:
-        """The fields of :class:`~vlmplan.models.configs.OracleConfig` (it sends no request:
-        ``timeout`` and ``num_retries`` have nothing to act on)."""
-        self.id = id
-        self.trial_timeout = float(trial_timeout)
+    def __init__(self, **common: Any) -> None:
+        """The fields of :class:`~vlmplan.models.configs.OracleConfig`: only the common ones."""
+        super().__init__(**common)
         self._disk: ResponseCache | None = None
         self._code = code_version() + "/" + vlmplan.__version__
         self._local = threading.local()  # each trial thread plans on its own scratch scene
@@ -117,20 +116,15 @@ class NoisyOracleModel(OracleModel):
     def __init__(
         self,
         *,
-        id: str,
-        trial_timeout: float,
-        timeout: float,
-        num_retries: int,
         seed: int,
         swap_prob: float,
         jitter: float,
         malformed_prob: float,
         anchor_prob: float,
+        **common: Any,
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.NoisyOracleConfig`."""
-        super().__init__(
-            id=id, trial_timeout=trial_timeout, timeout=timeout, num_retries=num_retries
-        )
+        super().__init__(**common)
         self.seed = int(seed)
         self.swap_prob = float(swap_prob)
         self.jitter = float(jitter)

@@ -8,28 +8,25 @@ It re-scores old runs after a fix, and checks that a result reproduces on anothe
 from __future__ import annotations
 
 import threading
+from typing import Any
 
-from vlmplan.models.base import ModelConfigError, ModelServiceError, Query, Reply
+from vlmplan.models.base import ModelBase, ModelConfigError, ModelServiceError, Query, Reply
 from vlmplan.records import TrialRecord
 from vlmplan.store import KIND, PARENT, resolve_uri, search_all_runs, trial_records
 
 
-class ReplayModel:
+class ReplayModel(ModelBase):
     def __init__(
         self,
         *,
-        id: str,
-        trial_timeout: float,
-        timeout: float,
-        num_retries: int,
         source: str | None,
         tracking_uri: str | None,
         expect_env: str | None,
         expect_planner: str | None,
+        **common: Any,
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.ReplayConfig`."""
-        self.id = id
-        self.trial_timeout = float(trial_timeout)
+        super().__init__(**common)
         self.source = source
         self.uri = resolve_uri(tracking_uri)
         self.expect = {"env": expect_env, "planner": expect_planner}
