@@ -9,7 +9,7 @@ from hydra.errors import ConfigCompositionException
 from tests.conftest import compose_config
 from vlmplan.models import build_model
 from vlmplan.models.base import ModelConfigError, Query, Reply
-from vlmplan.models.cache import CachedModel, ResponseCache
+from vlmplan.models.cache import CachedModel, Memo, ResponseCache
 from vlmplan.models.configs import SCHEMAS, OracleConfig
 from vlmplan.scenario import CONF_DIR, scenario_of
 
@@ -142,8 +142,34 @@ def test_build_model_wraps_only_models_that_key_their_queries(tmp_path, monkeypa
     llm = build_model(compose_config(["model=gpt-4.1-mini"]).model, cache_dir=str(tmp_path))
     assert isinstance(llm, CachedModel) and llm.id == "gpt-4.1-mini" and llm.takes_images
     oracle = build_model(OracleConfig(id="oracle"), cache_dir=str(tmp_path))
-    assert not isinstance(oracle, CachedModel) and oracle._disk is not None  # its plan memo
+    assert not isinstance(oracle, CachedModel) and oracle.plans.store is not None  # its plan memo
     hot = build_model(
         compose_config(["model=gpt-4.1-mini", "model.temperature=0.7"]).model, str(tmp_path)
     )
     assert hot.model.cache_key(Query([{"role": "user", "content": "x"}], None)) is None
+
+
+def _memo():
+    return Memo("t/", "test", encode=lambda v: {"v": v}, decode=lambda d: d["v"])
+
+
+def test_a_memo_keeps_values_in_process_and_shares_the_complete_ones(tmp_path):
+    memo = _memo()
+    memo.put_all([(b"a", 1, True), (b"b", 2, False)], persist=False)
+    memo.put_all([(b"a", 3, True), (b"b", 4, False)], persist=False)
+    assert (memo.get(b"a"), memo.get(b"b"), memo.get(b"c")) == (3, 2, None)
+    store = ResponseCache(tmp_path)
+    memo.keep_in(store)
+    memo.put_all([(b"c", 5, True)], persist=False)  # not complete: this process only
+    memo.put_all([(b"d", 6, True), (b"e", 7, False)], persist=True)
+    other = _memo()  # another process of the sweep
+    other.keep_in(ResponseCache(tmp_path))
+    assert (other.get(b"c"), other.get(b"d"), other.get(b"e")) == (None, 6, 7)
+    other.put_all([(b"d", 8, True)], persist=True)  # the store keeps the first answer
+    assert _memo_in(tmp_path).get(b"d") == 6 and len(store) == 2
+
+
+def _memo_in(path):
+    memo = _memo()
+    memo.keep_in(ResponseCache(path))
+    return memo

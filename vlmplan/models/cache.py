@@ -11,15 +11,17 @@ import contextlib
 import hashlib
 import json
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 from vlmplan.models.base import PlannerModel, Query, Reply
 from vlmplan.store import file_lock, retry, sqlite_busy
 
 T = TypeVar("T")
+V = TypeVar("V")
 BUSY_TIMEOUT_S = 60.0
 
 SCHEMA = """
@@ -167,3 +169,47 @@ def with_cache(model: PlannerModel, store: ResponseCache) -> PlannerModel:
     if callable(getattr(model, "cache_key", None)):
         return CachedModel(model, store)  # type: ignore[arg-type]
     return model
+
+
+class Memo(Generic[V]):
+    """Values a model computed, by key: in this process, and in the response cache once one is
+    given (:meth:`keep_in`), for the sweep's other processes. ``encode`` and ``decode`` turn a
+    value into the JSON the cache stores and back; keys get ``prefix``."""
+
+    def __init__(
+        self,
+        prefix: str,
+        model: str,
+        encode: Callable[[V], dict[str, Any]],
+        decode: Callable[[dict[str, Any]], V],
+    ) -> None:
+        self.prefix, self.model, self.encode, self.decode = prefix, model, encode, decode
+        self.store: ResponseCache | None = None
+        self._values: dict[bytes, V] = {}
+        self._lock = threading.Lock()
+
+    def keep_in(self, store: ResponseCache) -> None:
+        self.store = store
+
+    def get(self, key: bytes) -> V | None:
+        with self._lock:
+            known = self._values.get(key)
+        if known is None and self.store is not None:
+            stored = self.store.get(self.prefix + key.hex())
+            if stored is not None:
+                known = self.decode(stored)
+        return known
+
+    def put_all(self, entries: list[tuple[bytes, V, bool]], persist: bool) -> None:
+        """``(key, value, replace)`` each: in this process a value replaces the one known only
+        where ``replace`` says; in the store the first value written stays. ``persist``: write
+        them to the store too."""
+        with self._lock:
+            for key, value, replace in entries:
+                if replace:
+                    self._values[key] = value
+                else:
+                    self._values.setdefault(key, value)
+        if self.store is not None and persist:
+            for key, value, _ in entries:
+                self.store.put(self.prefix + key.hex(), self.model, self.encode(value))

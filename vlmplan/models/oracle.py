@@ -13,7 +13,7 @@ from typing import Any
 
 import vlmplan
 from vlmplan.models.base import ModelBase, PlanningContext, Query, Reply
-from vlmplan.models.cache import ResponseCache
+from vlmplan.models.cache import Memo, ResponseCache
 from vlmplan.models.oracle_search import OracleSearch
 from vlmplan.parsing import Action, render_plan
 from vlmplan.provenance import code_version
@@ -29,25 +29,24 @@ class OracleModel(ModelBase):
     def __init__(self, **common: Any) -> None:
         """The fields of :class:`~vlmplan.models.configs.OracleConfig`: only the common ones."""
         super().__init__(**common)
-        self._disk: ResponseCache | None = None
-        self._code = code_version() + "/" + vlmplan.__version__
+        # A plan is a function of the state and of this code (hence the commit in the key).
+        self.plans: Memo[tuple[Action, ...]] = Memo(
+            f"oracle/{code_version()}/{vlmplan.__version__}/",
+            "oracle",
+            encode=lambda plan: {"plan": [str(a) for a in plan]},
+            decode=lambda stored: tuple(_action(a) for a in stored["plan"]),
+        )
         self._local = threading.local()  # each trial thread plans on its own scratch scene
-        self._plans: dict[bytes, tuple[Action, ...]] = {}
-        self._lock = threading.Lock()
 
     def check_ready(self) -> None:
         return None
 
     def keep_plans_in(self, store: ResponseCache) -> None:
         """Searched plans persist in the response cache, shared by a sweep's processes: the six
-        planners of a scenario start from the same states, and a plan is a function of the state
-        and of this code (hence the commit in the key). This memoizes the search, plans through
-        states no query has reached yet included: the reply to a known state says so, which a
-        response cache in front of the oracle could not."""
-        self._disk = store
-
-    def _disk_key(self, key: bytes) -> str:
-        return "oracle/" + self._code + "/" + key.hex()
+        planners of a scenario start from the same states. This memoizes the search, plans
+        through states no query has reached yet included, and the reply to a known state says
+        so: not what a response cache in front of the oracle could do."""
+        self.plans.keep_in(store)
 
     def describe(self) -> dict[str, str]:
         return {"model_string": f"vlmplan/{self.id}", "endpoint": "local (scripted)"}
@@ -55,12 +54,7 @@ class OracleModel(ModelBase):
     def plan(self, query: Query) -> tuple[list[Action], str]:
         ctx = query.context
         key = _state_key(ctx.task.id, ctx.state.state_bytes(), ctx.executed)
-        with self._lock:
-            known = self._plans.get(key)
-        if known is None and self._disk is not None:
-            stored = self._disk.get(self._disk_key(key))
-            if stored is not None:
-                known = tuple(_action(a) for a in stored["plan"])
+        known = self.plans.get(key)
         if known is not None:  # a state the oracle has planned from or through already
             return list(known), "the rest of a plan already found from this state"
         searches = self._local.__dict__.setdefault("searches", {})
@@ -68,19 +62,13 @@ class OracleModel(ModelBase):
         if search is None:
             search = searches[ctx.task.id] = OracleSearch(ctx.task, ctx.sandbox(ctx.task))
         found = search.plan(ctx.state, ctx.executed)
-        with self._lock:
-            self._plans[key] = tuple(found.actions)
-            for state, events, next_index in found.checkpoints:
-                self._plans.setdefault(
-                    _state_key(ctx.task.id, state, events), tuple(found.actions[next_index:])
-                )
-        if self._disk is not None and found.complete:
-            self._disk.put(self._disk_key(key), "oracle", {"plan": [str(a) for a in found.actions]})
-            for state, events, next_index in found.checkpoints:
-                rest = [str(a) for a in found.actions[next_index:]]
-                self._disk.put(
-                    self._disk_key(_state_key(ctx.task.id, state, events)), "oracle", {"plan": rest}
-                )
+        # The states the simulated plan passed through get the rest of it (a state found
+        # before keeps its plan); only a plan that completes the task is shared.
+        entries = [(key, tuple(found.actions), True)] + [
+            (_state_key(ctx.task.id, state, events), tuple(found.actions[i:]), False)
+            for state, events, i in found.checkpoints
+        ]
+        self.plans.put_all(entries, persist=found.complete)
         reasoning = "Oracle: an order that satisfies every rule, with placements checked by the motion planner."
         if found.note:
             reasoning += " " + found.note

@@ -15,7 +15,7 @@ class RequestDeadline(Exception):
     """No complete reply within ``model.timeout`` (retried like a time-out)."""
 
 
-class _RequestThreads:
+class RequestThreads:
     """Daemon threads that send requests, reused from request to request (a thread per request
     would give the allocator a new arena each time, and the process would grow), and never
     holding up the process's exit (a request past its deadline is left to end on its own)."""
@@ -54,7 +54,7 @@ class _RequestThreads:
                 future.set_exception(error)
 
 
-REQUESTS = _RequestThreads()
+REQUESTS = RequestThreads()
 
 
 def completion_within(litellm: ModuleType, kwargs: dict[str, Any], seconds: float) -> Any:
