@@ -43,25 +43,23 @@ def _outside_m(spec: ObjectSpec) -> float:
     return float((pts @ hull.equations[:, :3].T + hull.equations[:, 3]).max())
 
 
-ROUND_SOLIDS = sorted(
-    n for n, o in OBJECTS.items() if o.shape in ("sphere", "ellipsoid", "capsule")
-)
-
-
-@pytest.mark.parametrize("name", sorted(set(OBJECTS) - set(ROUND_SOLIDS)))
+@pytest.mark.parametrize("name", sorted(OBJECTS))
 def test_every_hull_bounds_the_solid_its_geom_builds(name):
+    """Round solids included: their outline rings alone fell short near the poles by up to
+    0.9 mm (spheres, ellipsoids) and 2.2 mm (the banana's capsule)."""
     assert _outside_m(OBJECTS[name]) <= 1e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: latitude rings are inflated sideways only, so the solid passes the hull near "
-    "its poles (0.4 to 0.9 mm for spheres and ellipsoids, 2.2 mm for the banana's capsule); "
-    "fixing it changes the motion, so it is not part of the bit-identical refactor",
-)
-@pytest.mark.parametrize("name", ROUND_SOLIDS)
-def test_round_hulls_bound_their_solid_near_the_poles(name):
-    assert _outside_m(OBJECTS[name]) <= 1e-9
+@pytest.mark.parametrize("name", sorted(OBJECTS))
+def test_the_hull_adds_nothing_to_the_outline_s_extents_or_footprint(name):
+    spec = OBJECTS[name]
+    hull, outline = spec.hull_points(), spec.geometry.outline_points(spec.size, 24)
+    assert np.allclose(hull.max(0), outline.max(0)) and np.allclose(hull.min(0), outline.min(0))
+    angles = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    assert np.allclose(
+        (hull[:, :2] @ directions.T).max(0), (spec.outline_xy() @ directions.T).max(0)
+    )
 
 
 def test_shapes_say_their_symmetry_and_the_gripper_closes_across_the_narrow_axis():

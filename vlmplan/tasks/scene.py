@@ -300,6 +300,6 @@ def rec_contains(rec: Receptacle, footprint_xy: np.ndarray) -> bool:
 
 def footprint(spec: ObjectSpec, x: float, y: float, yaw: float) -> np.ndarray:
     """The upright object's footprint points at (x, y, yaw), for planning and sampling."""
-    pts = spec.hull_points()[:, :2]
+    pts = spec.outline_xy()
     c, s = np.cos(yaw), np.sin(yaw)
     return pts @ np.array([[c, s], [-s, c]]) + np.array([x, y])

@@ -34,10 +34,14 @@ class Shape:
         return None if self.round else 1
 
     def hull_points(self, size: Size, n: int) -> np.ndarray:
-        """Points in the object's frame whose convex hull bounds the object: exactly for boxes
-        and cylinders, and for round solids on every axis and in the footprint; between a pole
-        and its nearest ring the solid passes the hull by up to 0.9 mm (2.2 mm for the banana's
-        capsule), since the rings are inflated sideways only (``tests/tasks/test_spec.py``)."""
+        """Points in the object's frame whose convex hull bounds the object (checked against
+        the solid in ``tests/tasks/test_spec.py``): :meth:`outline_points`, and for round
+        solids the rings that bound them near their poles too."""
+        return self.outline_points(size, n)
+
+    def outline_points(self, size: Size, n: int) -> np.ndarray:
+        """Points whose projection bounds the upright object's footprint (what placing and
+        sampling test)."""
         raise NotImplementedError
 
     def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
@@ -46,6 +50,21 @@ class Shape:
 
     def __repr__(self) -> str:
         return self.name
+
+
+def _tangent_rings(n: int, steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The unit sphere's bounding rings as (xy, z): in a meridian, the vertices of the polygon
+    whose edges touch the circle at every ``pi / steps`` from pole to pole (each vertex midway,
+    at radius 1 / cos(pi / (2 steps))), turned into :func:`_ring` polygons. Their hull bounds
+    the sphere everywhere; the poles' edges are flat at z = ±1 and the widest ring reaches
+    radius 1, so they add nothing to the extents or the footprint."""
+    half = np.pi / (2 * steps)
+    lats = np.linspace(-np.pi / 2 + half, np.pi / 2 - half, steps)
+    radius = 1.0 / np.cos(half)
+    ring = _ring(n)
+    xy = np.concatenate([ring * (np.cos(lat) * radius) for lat in lats])
+    z = np.repeat(np.sin(lats) * radius, n)
+    return xy, z
 
 
 def _ring(n: int) -> np.ndarray:
@@ -66,7 +85,7 @@ class Box(Shape):
             return None
         return 0 if size[0] < size[1] else 1
 
-    def hull_points(self, size: Size, n: int) -> np.ndarray:
+    def outline_points(self, size: Size, n: int) -> np.ndarray:
         sx, sy, sz = (0.5 * s for s in size)
         return np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
 
@@ -78,7 +97,7 @@ class Cylinder(Shape):
     name = "cylinder"
     round = True
 
-    def hull_points(self, size: Size, n: int) -> np.ndarray:
+    def outline_points(self, size: Size, n: int) -> np.ndarray:
         sx, sy, sz = (0.5 * s for s in size)
         ring = _ring(n)
         return np.concatenate(
@@ -94,7 +113,7 @@ class Capsule(Shape):
 
     name = "capsule"
 
-    def hull_points(self, size: Size, n: int) -> np.ndarray:
+    def outline_points(self, size: Size, n: int) -> np.ndarray:
         sx, sy, _ = (0.5 * s for s in size)
         ring, inflate = _ring(n), 1.0 / np.cos(np.pi / n)
         r, half_len = sy, sx - sy
@@ -107,6 +126,17 @@ class Capsule(Shape):
                 )
         return np.concatenate(pts)
 
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        """The outline's rings are inflated sideways only: near its poles each end sphere
+        passed them by up to 2.2 mm (the banana); the tangent rings bound it everywhere."""
+        r, half_len = 0.5 * size[1], 0.5 * size[0] - 0.5 * size[1]
+        xy, z = _tangent_rings(n)
+        caps = [
+            np.column_stack([cx + xy[:, 0] * r, xy[:, 1] * r, z * r])
+            for cx in (-half_len, half_len)
+        ]
+        return np.concatenate([self.outline_points(size, n), *caps])
+
     def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
         sx, sy = 0.5 * size[0], 0.5 * size[1]
         return "capsule", (sy, sx - sy), _LIE_ALONG_X  # radius, half length of the cylinder
@@ -115,8 +145,8 @@ class Capsule(Shape):
 class Ellipsoid(Shape):
     name = "ellipsoid"
 
-    def hull_points(self, size: Size, n: int) -> np.ndarray:
-        """Latitude rings, each circumscribed, plus the poles."""
+    def outline_points(self, size: Size, n: int) -> np.ndarray:
+        """Latitude rings, each circumscribed sideways, plus the poles."""
         sx, sy, sz = (0.5 * s for s in size)
         ring = _ring(n)
         pts = [np.array([[0.0, 0.0, -sz], [0.0, 0.0, sz]])]
@@ -135,6 +165,15 @@ class Ellipsoid(Shape):
             )
         )
         return np.concatenate(pts)
+
+    def hull_points(self, size: Size, n: int) -> np.ndarray:
+        """The outline's rings are inflated sideways only: between them, most near the poles,
+        the solid passed them by up to 2 % of its radius; the tangent rings bound it
+        everywhere."""
+        sx, sy, sz = (0.5 * s for s in size)
+        xy, z = _tangent_rings(n)
+        caps = np.column_stack([xy[:, 0] * sx, xy[:, 1] * sy, z * sz])
+        return np.concatenate([self.outline_points(size, n), caps])
 
     def geom(self, size: Size) -> tuple[str, tuple[float, ...], Quat]:
         return "ellipsoid", tuple(0.5 * s for s in size), _UPRIGHT
@@ -191,10 +230,22 @@ class ObjectSpec:
         (:meth:`Shape.hull_points`). Computed once per object and size; read-only."""
         return _hull_points(self, n)
 
+    def outline_xy(self, n: int = 24) -> np.ndarray:
+        """Points in the object's frame, (x, y), whose hull is the upright object's footprint
+        (:meth:`Shape.outline_points`). Computed once; read-only."""
+        return _outline_xy(self, n)
+
 
 @functools.cache
 def _hull_points(spec: ObjectSpec, n: int) -> np.ndarray:
     pts = spec.geometry.hull_points(spec.size, n)
+    pts.setflags(write=False)
+    return pts
+
+
+@functools.cache
+def _outline_xy(spec: ObjectSpec, n: int) -> np.ndarray:
+    pts = spec.geometry.outline_points(spec.size, n)[:, :2].copy()
     pts.setflags(write=False)
     return pts
 
