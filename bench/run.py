@@ -170,7 +170,9 @@ def mlflow_record(tmp: Path, uri: str, trials: int = 16) -> dict[str, float]:
 
 
 def mlflow_server(tmp: Path) -> tuple[subprocess.Popen, str]:
-    """An ``mlflow server`` on a free port with a SQLite store, started for the benchmark."""
+    """An ``mlflow server`` on a free port with a SQLite store, started for the benchmark in a
+    process group of its own: stop it with :func:`stop_server` (its uvicorn and job-runner
+    children outlive a kill of the ``mlflow`` process alone, about 4 GB each)."""
     import socket
     import urllib.request
 
@@ -197,6 +199,7 @@ def mlflow_server(tmp: Path) -> tuple[subprocess.Popen, str]:
         cwd=tmp,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     uri = f"http://127.0.0.1:{port}"
     for _ in range(120):
@@ -205,8 +208,19 @@ def mlflow_server(tmp: Path) -> tuple[subprocess.Popen, str]:
             return proc, uri
         except OSError:
             time.sleep(0.5)
-    proc.kill()
+    stop_server(proc)
     raise RuntimeError("mlflow server did not start")
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    """Stop a server started by :func:`mlflow_server`, its children included."""
+    import contextlib
+    import os
+    import signal
+
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
 
 
 def render_concurrency(workers: int, views: int = 4) -> dict[str, float]:
@@ -356,7 +370,7 @@ def main() -> None:
             try:
                 server_record = mlflow_record(tmp, uri, trials)
             finally:
-                server.terminate()
+                stop_server(server)
             result = {
                 "motion_per_action_median_s": motion(1)["per_action_median_s"]
                 if not quick

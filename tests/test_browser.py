@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import base64
 import html
+import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -69,6 +71,7 @@ def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
     server = subprocess.Popen(
         [str(mlflow), "ui", "--backend-store-uri", uri, "--port", str(port)],
         cwd=store, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its uvicorn and job-runner children are stopped with it
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 120
@@ -85,7 +88,7 @@ def test_the_mlflow_ui_opens_on_the_studys_runs_table(store, tmp_path):
             if re.search(row, text):
                 break
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
     assert "Training runs" in text  # the model-training view, not the GenAI traces page
     assert "cube_easy/noisy_oracle/CL-F" in text and "cube_easy/noisy_oracle/OL" in text
