@@ -143,6 +143,10 @@ def test_build_model_wraps_only_models_that_key_their_queries(tmp_path, monkeypa
     assert isinstance(llm, CachedModel) and llm.id == "gpt-4.1-mini" and llm.takes_images
     oracle = build_model(OracleConfig(id="oracle"), cache_dir=str(tmp_path))
     assert not isinstance(oracle, CachedModel) and oracle.plans.store is not None  # its plan memo
+    replay = build_model(
+        compose_config(["model=replay", "model.source=r1"]).model, str(tmp_path / "unused")
+    )
+    assert not isinstance(replay, CachedModel) and not (tmp_path / "unused").exists()
     hot = build_model(
         compose_config(["model=gpt-4.1-mini", "model.temperature=0.7"]).model, str(tmp_path)
     )

@@ -35,9 +35,9 @@ def build_model(cfg: DictConfig | ModelSchema, cache_dir: str | None) -> Planner
             raise cause from None
         raise ModelConfigError(f"model.{cfg.id}: cannot build {cfg._target_}: {err}") from err
     if cache_dir:
-        from vlmplan.models.cache import ResponseCache, with_cache
+        from vlmplan.models.cache import with_cache
 
-        model = with_cache(model, ResponseCache(cache_dir))
+        model = with_cache(model, cache_dir)
     return model
 
 

@@ -161,14 +161,18 @@ class CachedModel:
         return reply
 
 
-def with_cache(model: PlannerModel, store: ResponseCache) -> PlannerModel:
-    """The model with the response cache where it can use one: answers of a model that keys
-    its queries come from the cache; a model that memoizes its own work shares it there."""
-    if callable(getattr(model, "keep_plans_in", None)):
+def with_cache(model: PlannerModel, directory: str | Path) -> PlannerModel:
+    """The model with the response cache in ``directory`` where it can use one: answers of a
+    model that keys its queries come from the cache; a model that memoizes its own work shares
+    it there. A model that does neither (a replay, the local model) opens no cache."""
+    memoizes = callable(getattr(model, "keep_plans_in", None))
+    keyed = callable(getattr(model, "cache_key", None))
+    if not (memoizes or keyed):
+        return model
+    store = ResponseCache(directory)
+    if memoizes:
         model.keep_plans_in(store)  # type: ignore[attr-defined]
-    if callable(getattr(model, "cache_key", None)):
-        return CachedModel(model, store)  # type: ignore[arg-type]
-    return model
+    return CachedModel(model, store) if keyed else model  # type: ignore[arg-type]
 
 
 class Memo(Generic[V]):
