@@ -43,6 +43,9 @@ class ResumeConfig:
 class CacheConfig:
     dir: str = ".vlmplan_cache"
     enabled: bool = True
+    # views drawn before, by scene state (views.sqlite in dir), at most this many megabytes;
+    # the least recently used go first; 0: every view is drawn (vlmplan.planning.view_cache)
+    views_mb: int = 2048
 
 
 @dataclass

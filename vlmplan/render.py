@@ -7,8 +7,10 @@ import copy
 import io
 import os
 import queue
+import struct
 import threading
 import time
+import zlib
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -26,7 +28,8 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Views:
-    """The two PNG views sent with a query (and the front view's pixels, for the storyboard)."""
+    """The two PNG views sent with a query, and their pixels (for the storyboard and the
+    trial page's thumbnails, which then decode no PNG)."""
 
     front: bytes
     top: bytes
@@ -37,12 +40,43 @@ class Views:
         return {"front": self.front, "top": self.top}
 
 
-def encode_png(pixels: np.ndarray) -> bytes:
-    from PIL import Image
+# What :func:`encode_png`'s bytes are. Cached answers key on the request, so on these bytes:
+# change this name with the encoding (the pixels decoded stay the frame's whatever it is).
+PNG_FORMAT = "png-up-rle1"
 
-    buf = io.BytesIO()
-    Image.fromarray(pixels).save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
+
+def encode_png(pixels: np.ndarray) -> bytes:
+    """A lossless PNG of an RGB frame (height, width, 3; uint8): each row stored as its
+    difference from the row above (PNG's "Up" filter) in one zlib stream at level 1 with
+    run-length matching. Pillow's fastest level took 22 ms a 640x480 view and 30 ms to decode;
+    this takes 11 ms and 5 ms, and is 10 % smaller. zlib runs outside the interpreter lock, so
+    the trial threads encode in parallel. Another shape goes through Pillow."""
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format="PNG", compress_level=1)
+        return buf.getvalue()
+    height, width, _ = pixels.shape
+    rows = np.ascontiguousarray(pixels).reshape(height, width * 3)
+    raw = np.empty((height, width * 3 + 1), np.uint8)
+    raw[:, 0] = 2  # filter type Up (the first row's "above" is zeros: itself)
+    raw[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=raw[1:, 1:])  # modulo 256, as PNG defines it
+    packer = zlib.compressobj(1, zlib.DEFLATED, 15, 9, zlib.Z_RLE)
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
+    return b"".join(
+        (
+            b"\x89PNG\r\n\x1a\n",
+            _png_chunk(b"IHDR", header),
+            _png_chunk(b"IDAT", packer.compress(raw.data) + packer.flush()),
+            _png_chunk(b"IEND", b""),
+        )
+    )
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
 
 @dataclass(frozen=True)
@@ -148,6 +182,8 @@ class SharedRenderer:
 
     def __init__(self, model: Any, width: int = 640, height: int = 480) -> None:
         self.width, self.height = width, height
+        self.drawn_model = model  # as drawn: the renderer sets its lighting (the views' key)
+        self.gl_name = _gl_backend()  # and the GL renderer's own name, once it is made
         self.stats = RenderStats()
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._stats_lock = threading.Lock()
@@ -164,6 +200,7 @@ class SharedRenderer:
         except BaseException as err:
             ready.set_exception(err)
             return
+        self.gl_name = _gl_renderer_name(self.gl_name)
         ready.set_result(None)
         while True:
             request = self._requests.get()
@@ -196,7 +233,7 @@ class SharedRenderer:
 
     def views(self, data: Any) -> Views:
         front, top = self._draw(data, ("front", "top"))
-        return Views(encode_png(front), encode_png(top), front)
+        return Views(encode_png(front), encode_png(top), front, top)
 
     def close(self) -> None:
         if self._thread.is_alive():
@@ -242,6 +279,18 @@ def probe_renderer(task: TaskSpec, width: int, height: int) -> None:
             "machine set MUJOCO_GL=egl; a smaller render.width/height if the size is refused; "
             "or run without views: model.images=false (and record.scene_views=false)"
         ) from err
+
+
+def _gl_renderer_name(backend: str) -> str:
+    """The current GL context's renderer and version (``llvmpipe (LLVM 15.0.6, 256 bits)``):
+    two GL implementations may draw the same scene in different pixels."""
+    try:
+        from OpenGL import GL
+
+        names = (GL.glGetString(GL.GL_RENDERER), GL.glGetString(GL.GL_VERSION))
+        return f"{backend}: " + " / ".join(n.decode("utf-8", "replace") for n in names if n)
+    except Exception:  # no PyOpenGL for this backend: its name alone
+        return backend
 
 
 def _gl_backend() -> str:

@@ -25,6 +25,7 @@ from vlmplan.planners import Planner, build_planner
 from vlmplan.planning.loop import TrialRunner
 from vlmplan.planning.pairing import FirstAnswers
 from vlmplan.planning.settings import TrialSettings
+from vlmplan.planning.view_cache import ViewCache
 from vlmplan.records import TrialRecord, write_atomic
 from vlmplan.scenario import Scenario, scenario_of
 from vlmplan.tasks import get_task
@@ -225,6 +226,15 @@ def _todo(job: Job, tracker: Tracker | None) -> list[int]:
     return todo
 
 
+def _view_cache(job: Job) -> ViewCache | None:
+    """The views drawn before, by state (``cache.views_mb``; none with the cache off or for a
+    model that takes no images)."""
+    cache = job.cfg.cache
+    if not (cache.enabled and cache.views_mb > 0 and job.model.takes_images):
+        return None
+    return ViewCache(cache.dir, cache.views_mb)
+
+
 class Trials:
     """A job's trials on ``trial_workers`` threads: one runner per thread, each trial's files
     written and recorded as it ends, and no new trial once one has failed the job."""
@@ -232,6 +242,7 @@ class Trials:
     def __init__(self, job: Job, tracker: Tracker | None, todo: int) -> None:
         self.job, self.tracker = job, tracker
         self.first_answers = FirstAnswers(job.cfg.cache.dir)
+        self.view_cache = _view_cache(job)
         self.local = threading.local()
         self.runners: list[TrialRunner] = []
         self.lock = threading.Lock()
@@ -246,7 +257,13 @@ class Trials:
         if not hasattr(self.local, "runner"):
             job = self.job
             self.local.runner = TrialRunner(
-                job.task, job.model, job.planner, job.settings, job.scenario, self.first_answers
+                job.task,
+                job.model,
+                job.planner,
+                job.settings,
+                job.scenario,
+                self.first_answers,
+                self.view_cache,
             )
             with self.lock:
                 self.runners.append(self.local.runner)
@@ -309,6 +326,8 @@ class Trials:
         for r in self.runners:
             r.close()
         self.first_answers.close()
+        if self.view_cache is not None:
+            self.view_cache.close()
 
 
 @runtime_checkable

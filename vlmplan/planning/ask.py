@@ -8,6 +8,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 from vlmplan.models.base import PlannerModel, PlanningContext, Query, Reply
 from vlmplan.motion.executor import MotionExecutor
@@ -18,7 +19,7 @@ from vlmplan.planners import Planner
 from vlmplan.planning import prompts
 from vlmplan.planning.pairing import FirstAnswers, answer_key
 from vlmplan.records import ActionRecord, QueryRecord
-from vlmplan.render import SharedRenderer, Views
+from vlmplan.render import Views
 from vlmplan.scenario import Scenario
 from vlmplan.tasks.rules import PlaceEvent, violation_flags
 from vlmplan.tasks.scene import Scene
@@ -78,12 +79,12 @@ class Asker:
         model: PlannerModel,
         planner: Planner,
         spec: PlannerSpec,
-        renderer: Callable[[], SharedRenderer],
+        draw: Callable[[Any], Views],
         max_plan_actions: int,
         pairing: Pairing | None = None,
     ) -> None:
         self.scene, self.executor, self.model = scene, executor, model
-        self.planner, self.spec, self.renderer = planner, spec, renderer
+        self.planner, self.spec, self.draw = planner, spec, draw  # draw(data): the two views
         self.max_plan_actions = max_plan_actions
         self.pairing = pairing  # None: every trial asks its first query itself
 
@@ -135,7 +136,7 @@ class Asker:
         if not self.model.takes_images:
             return None, 0.0
         t0 = time.perf_counter()
-        views = self.renderer().views(self.scene.data)
+        views = self.draw(self.scene.data)
         render_s = time.perf_counter() - t0
         trace.render_s += render_s
         return views, render_s

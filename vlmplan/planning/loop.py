@@ -20,8 +20,9 @@ from vlmplan.planners import Planner
 from vlmplan.planning.ask import COMPUTE_SLOTS, Asker, Pairing, Trace, planned_events
 from vlmplan.planning.pairing import FirstAnswers
 from vlmplan.planning.settings import TrialSettings
+from vlmplan.planning.view_cache import ViewCache
 from vlmplan.records import ActionRecord, TrialRecord
-from vlmplan.render import SharedRenderer, encode_png, shared_renderer
+from vlmplan.render import SharedRenderer, Views, encode_png, shared_renderer
 from vlmplan.scenario import Scenario
 from vlmplan.storyboard import storyboard
 from vlmplan.tasks.rules import PlaceEvent, final_logical_plan, violation_flags
@@ -54,8 +55,13 @@ class TrialRunner:
         settings: TrialSettings | None = None,
         scenario: Scenario | None = None,
         first_answers: FirstAnswers | None = None,
+        view_cache: ViewCache | None = None,
     ) -> None:
+        """``first_answers``: the store of first answers the OL -> CL pairing shares (None:
+        every trial asks its own); ``view_cache``: views drawn before, by state (None: each is
+        drawn)."""
         self.task, self.model, self.planner = task, model, planner
+        self.view_cache = view_cache
         settings = settings or TrialSettings()
         self.settings, self.scenario = settings, scenario
         self.last_pixels: dict[str, np.ndarray] = {}  # the last trial's views, as arrays
@@ -72,7 +78,7 @@ class TrialRunner:
             model,
             planner,
             self.spec,
-            self._renderer,
+            self._views,
             settings.max_plan_actions,
             pairing,
         )
@@ -80,6 +86,12 @@ class TrialRunner:
     def _renderer(self) -> SharedRenderer:
         """The process's renderer of this task (shared by the job's trial threads)."""
         return shared_renderer(self.task, self.settings.width, self.settings.height)
+
+    def _views(self, data: object) -> Views:
+        """The two views of ``data``: from the view cache where this state was drawn before."""
+        if self.view_cache is not None:
+            return self.view_cache.views(self._renderer(), data)
+        return self._renderer().views(data)
 
     def close(self) -> None:
         """Nothing of the runner's own is left open (the shared renderer closes at exit)."""
