@@ -3,9 +3,14 @@ against a local server that answers every request after 2 s (bench/apiserver.py)
 settings docs/performance.md recommends. Prints one JSON line.
 
     python bench/paper.py [--trials 50] [--delay 2] [--workers 50] [--launcher joblib]
+                          [--answers FILE] [--code CHECKOUT] [OVERRIDE ...]
 
 The answers are the oracle's (made in-process first, not timed), so the trials take the paths
 a planner that answers well would; images are on (views rendered and sent with every query).
+The answer server runs in this process: its CPU time (``server_cpu_s``, parsing the requests'
+JSON and their images) is reported apart from the sweep's (``sweep_cpu_s``), and it shares the
+machine's cores with the sweep. ``--code`` times another checkout's vlmplan (old against new);
+OVERRIDEs are added to the command (``cache.views_mb=0``, say).
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ def main() -> None:
     parser.add_argument("--launcher", default="joblib", help="hydra/launcher (basic: one process)")
     parser.add_argument("--answers", type=Path, help="an answers file made before (else made)")
     parser.add_argument("--keep", type=Path, help="run in this directory and keep it")
+    parser.add_argument("--code", type=Path, help="another checkout's vlmplan to time")
+    parser.add_argument("overrides", nargs="*", help="more overrides for the command")
     args = parser.parse_args()
 
     from bench.apiserver import AnswerServer, make_answers
@@ -67,17 +74,22 @@ def main() -> None:
             f"hydra/launcher={args.launcher}",
             f"cache.dir={work / 'cache'}",
             f"hydra.sweep.dir={work / 'multirun'}",
+            *args.overrides,
         ]
-        start = time.perf_counter()
+        env = {**os.environ, "OPENAI_API_KEY": "sk-bench"}
+        if args.code:
+            env["PYTHONPATH"] = str(args.code.resolve())
+        start, cpu, children = time.perf_counter(), time.process_time(), _children_cpu()
         subprocess.run(
             command,
             cwd=work,
             check=True,
-            env={**os.environ, "OPENAI_API_KEY": "sk-bench"},
+            env=env,
             stdout=subprocess.DEVNULL,
             stderr=(work / "sweep.log").open("w"),
         )
         wall = time.perf_counter() - start
+        server_cpu, sweep_cpu = time.process_time() - cpu, _children_cpu() - children
         requests, unknown = server.requests, server.unknown
     records = [
         json.loads(p.read_text(encoding="utf-8"))
@@ -90,6 +102,8 @@ def main() -> None:
         json.dumps(
             {
                 "wall_s": wall,
+                "sweep_cpu_s": sweep_cpu,
+                "server_cpu_s": server_cpu,
                 "trials": len(records),
                 "valid": sum(r["valid"] for r in records),
                 "task_completed": sum(r["metrics"]["task_completed"] for r in records),
@@ -107,6 +121,11 @@ def main() -> None:
             }
         )
     )
+
+
+def _children_cpu() -> float:
+    times = os.times()
+    return times.children_user + times.children_system
 
 
 if __name__ == "__main__":

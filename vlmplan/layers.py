@@ -37,7 +37,7 @@ LAYERS: tuple[Layer, ...] = (  # bottom up: a layer may import only layers liste
     Layer(
         "shared",
         "the shared values: records, parsing, metrics, text, URIs and credentials, the "
-        "registry, once and the writer thread, provenance, the storyboard",
+        "registry, once and the writer thread, provenance, PNG files, the storyboard",
         modules=(
             "vlmplan",
             "vlmplan.concurrency",
@@ -49,6 +49,7 @@ LAYERS: tuple[Layer, ...] = (  # bottom up: a layer may import only layers liste
             "vlmplan.parsing",
             "vlmplan.planner_spec",
             "vlmplan.plugins",
+            "vlmplan.png",
             "vlmplan.provenance",
             "vlmplan.records",
             "vlmplan.registry",

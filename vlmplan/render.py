@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import atexit
 import copy
-import io
 import os
 import queue
-import struct
 import threading
 import time
-import zlib
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -19,6 +16,7 @@ import numpy as np
 
 from vlmplan.concurrency import once
 from vlmplan.gl import configure_gl, detect_gl_backend  # noqa: F401 (importable here too)
+from vlmplan.png import PNG_FORMAT, encode_png  # noqa: F401 (importable here too)
 
 if TYPE_CHECKING:
     import mujoco
@@ -38,45 +36,6 @@ class Views:
 
     def as_dict(self) -> dict[str, bytes]:
         return {"front": self.front, "top": self.top}
-
-
-# What :func:`encode_png`'s bytes are. Cached answers key on the request, so on these bytes:
-# change this name with the encoding (the pixels decoded stay the frame's whatever it is).
-PNG_FORMAT = "png-up-rle1"
-
-
-def encode_png(pixels: np.ndarray) -> bytes:
-    """A lossless PNG of an RGB frame (height, width, 3; uint8): each row stored as its
-    difference from the row above (PNG's "Up" filter) in one zlib stream at level 1 with
-    run-length matching. Pillow's fastest level took 22 ms a 640x480 view and 30 ms to decode;
-    this takes 11 ms and 5 ms, and is 10 % smaller. zlib runs outside the interpreter lock, so
-    the trial threads encode in parallel. Another shape goes through Pillow."""
-    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
-        from PIL import Image
-
-        buf = io.BytesIO()
-        Image.fromarray(pixels).save(buf, format="PNG", compress_level=1)
-        return buf.getvalue()
-    height, width, _ = pixels.shape
-    rows = np.ascontiguousarray(pixels).reshape(height, width * 3)
-    raw = np.empty((height, width * 3 + 1), np.uint8)
-    raw[:, 0] = 2  # filter type Up (the first row's "above" is zeros: itself)
-    raw[0, 1:] = rows[0]
-    np.subtract(rows[1:], rows[:-1], out=raw[1:, 1:])  # modulo 256, as PNG defines it
-    packer = zlib.compressobj(1, zlib.DEFLATED, 15, 9, zlib.Z_RLE)
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
-    return b"".join(
-        (
-            b"\x89PNG\r\n\x1a\n",
-            _png_chunk(b"IHDR", header),
-            _png_chunk(b"IDAT", packer.compress(raw.data) + packer.flush()),
-            _png_chunk(b"IEND", b""),
-        )
-    )
-
-
-def _png_chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
 
 @dataclass(frozen=True)

@@ -28,13 +28,14 @@ def _pixels(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
+@pytest.mark.parametrize("photo", [True, False])
 @pytest.mark.parametrize("shape", [(480, 640, 3), (1, 1, 3), (7, 5, 3), (3, 2, 4)])
-def test_png_keeps_every_pixel(shape):
+def test_png_keeps_every_pixel(shape, photo):
     pixels = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
-    png = encode_png(pixels)
+    png = encode_png(pixels, photo)
     Image.open(io.BytesIO(png)).verify()  # a well-formed PNG (chunks and their CRCs)
     assert np.array_equal(np.asarray(Image.open(io.BytesIO(png))), pixels)
-    assert encode_png(pixels) == png  # the same frame, the same bytes (cached answers key on them)
+    assert encode_png(pixels, photo) == png  # the same frame, the same bytes (answers key on them)
 
 
 def test_a_rendered_view_survives_encoding_exactly():
