@@ -327,7 +327,14 @@ class Trials:
             r.close()
         self.first_answers.close()
         if self.view_cache is not None:
-            self.view_cache.close()
+            cache = self.view_cache
+            log.info(
+                "%s: views drawn %d, from views.sqlite %d",
+                self.job.scenario.label,
+                cache.misses,
+                cache.hits,
+            )
+            cache.close()
 
 
 @runtime_checkable
