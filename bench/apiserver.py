@@ -79,6 +79,7 @@ class AnswerServer:
         self.delay = delay
         self.requests = 0
         self.unknown = 0
+        self.first_at: float | None = None  # time.time() of the first request
         self._lock = threading.Lock()
         server = self
 
@@ -92,6 +93,8 @@ class AnswerServer:
                 raw = self.rfile.read(int(self.headers.get("Content-Length", 0)))
                 text = server.answers.get(_prompt_of(json.loads(raw)))
                 with server._lock:
+                    if server.first_at is None:
+                        server.first_at = time.time()
                     server.requests += 1
                     server.unknown += text is None
                 time.sleep(server.delay)
