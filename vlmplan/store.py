@@ -13,11 +13,14 @@ how trial runs map to trial outcomes and records. mlflow is imported on first us
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
 import logging
 import os
+import shutil
+import sqlite3
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -33,7 +36,7 @@ from vlmplan.retry import configure_waits as configure_waits
 from vlmplan.retry import retrying as retrying
 from vlmplan.retry import store_gave_up as store_gave_up
 from vlmplan.text import safe_text, text_bytes
-from vlmplan.uris import credentials, redact
+from vlmplan.uris import credentials, redact, sqlite_path
 from vlmplan.uris import resolve_uri as resolve_uri  # where the store is: vlmplan.uris
 from vlmplan.uris import store_exists as store_exists
 
@@ -139,6 +142,70 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
         client = MlflowClient(tracking_uri=uri)
         experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
     return client, experiment.experiment_id if experiment is not None else None
+
+
+def open_client(uri: str) -> Any:
+    """A client of the store, with its schema made if there was none; called with
+    :func:`store_init_lock` held. A new SQLite store is a copy of an empty one that MLflow made
+    once for this user (:func:`schema_template`: MLflow's migrations take over a second), else
+    MLflow makes it and the copy is kept for the next one."""
+    from mlflow.tracking import MlflowClient
+
+    path = sqlite_path(uri)
+    new = path if path is not None and not path.exists() else None
+    seeded = new is not None and _seed(new)
+    client = MlflowClient(tracking_uri=uri)  # opens the store: MLflow checks its schema
+    if new is not None and not seeded:
+        _keep_template(new)
+    return client
+
+
+def schema_template() -> Path:
+    """Where an empty SQLite store of this MLflow is kept: ``mlflow-schema/`` in vlmplan's
+    cache folder (``VLMPLAN_CACHE_HOME``, else ``$XDG_CACHE_HOME/vlmplan``), one file per MLflow
+    version and set of migrations."""
+    import mlflow
+
+    migrations = Path(mlflow.__file__).parent / "store" / "db_migrations" / "versions"
+    names = "\n".join(sorted(p.name for p in migrations.glob("*.py")))
+    digest = hashlib.sha256(names.encode()).hexdigest()[:16]
+    home = os.environ.get("VLMPLAN_CACHE_HOME") or Path(
+        os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "vlmplan"
+    )
+    return Path(home) / "mlflow-schema" / f"{mlflow.__version__}-{digest}.db"
+
+
+def _seed(path: Path) -> bool:
+    """Put a copy of the empty store at ``path`` (never over a file): whether it did."""
+    template = schema_template()
+    staged = path.with_name(f".{path.name}.{os.getpid()}.seed")
+    try:
+        shutil.copyfile(template, staged)
+        os.link(staged, path)  # fails if a file appeared there: that one stays
+        return True
+    except OSError as err:
+        log.debug("store not seeded from %s: %s", template, err)
+        return False
+    finally:
+        staged.unlink(missing_ok=True)
+
+
+def _keep_template(path: Path) -> None:
+    """Keep a copy of the store MLflow just made, less its Default experiment (MLflow makes
+    that one on opening a store without it, with this store's artifact folder and time)."""
+    template = schema_template()
+    staged = template.with_name(f"{template.name}.{os.getpid()}.tmp")
+    try:
+        template.parent.mkdir(parents=True, exist_ok=True)
+        made, copy = sqlite3.connect(path), sqlite3.connect(staged)
+        with contextlib.closing(made), contextlib.closing(copy):
+            made.backup(copy)
+            copy.execute("DELETE FROM experiments WHERE experiment_id = 0")
+            copy.commit()
+        os.replace(staged, template)
+    except (OSError, sqlite3.Error) as err:
+        log.debug("no store template kept at %s: %s", template, err)
+        staged.unlink(missing_ok=True)
 
 
 def invalid_cause_of(tags: dict[str, str]) -> str:

@@ -10,6 +10,7 @@ valid or broken by the motion stack, is skipped; one the service or a bug broke 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import logging
@@ -49,6 +50,7 @@ from vlmplan.store import (
     from_mlflow,
     invalid_cause_of,
     latest_by_trial,
+    open_client,
     resolve_uri,
     run_order,
     scenario_lock,
@@ -202,37 +204,21 @@ class Tracker:
 
     def _open_experiment(self, name: str) -> tuple[Any, str]:
         """A client of the store and the experiment's id, made (with the study's tags and view)
-        if it is not there; the tags an older store lacks are added."""
-        from mlflow.tracking import MlflowClient
-
+        if it is not there; the tags an older store lacks are added. Done once per process,
+        store and experiment (a launcher's worker runs many jobs; MLflow keeps the store open
+        for the process), and again only for tags this process has not made sure of (a
+        plug-in's metric, registered since)."""
+        wanted = experiment_tags()
+        known = _SET_UP.get((self.uri, name))
+        if known is not None and known.tags == wanted:
+            return known.client, known.experiment_id
         # The first use of a SQLite store creates its schema; two processes doing that at once
         # collide (MLflow's migrations are not concurrent-safe), so they take turns.
         with store_init_lock(self.uri):
-            client = MlflowClient(tracking_uri=self.uri)
-            experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
-            wanted = experiment_tags()
-            if experiment is None:
-                made = retrying(
-                    "create experiment",
-                    lambda: client.create_experiment(
-                        name,
-                        artifact_location=artifact_location(self.uri, name),
-                        tags=wanted,
-                    ),
-                )
-                return client, made
-            missing = {k: v for k, v in wanted.items() if k not in experiment.tags}
-            grown = grown_view(experiment.tags.get(VIEW_TAG))
-            if grown is not None:  # a metric registered since (a plug-in's): its column too
-                missing[VIEW_TAG] = grown
-            for key, value in missing.items():  # a store made before these tags existed
-                retrying(
-                    "tag experiment",
-                    functools.partial(
-                        client.set_experiment_tag, experiment.experiment_id, key, value
-                    ),
-                )
-            return client, experiment.experiment_id
+            client = known.client if known is not None else open_client(self.uri)
+            experiment_id = _set_up_experiment(client, self.uri, name, wanted)
+        _SET_UP[(self.uri, name)] = _SetUp(client, experiment_id, wanted)
+        return client, experiment_id
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held while this job runs the scenario (see :func:`scenario_lock`)."""
@@ -439,6 +425,45 @@ class Tracker:
         run_id = self.scenario_run_id
         if run_id is not None and not store_gave_up():  # a store gone: left RUNNING, then KILLED
             retrying("fail scenario run", lambda: self.client.set_terminated(run_id, "FAILED"))
+
+
+@dataclasses.dataclass(frozen=True)
+class _SetUp:
+    """An experiment this process has set up: its store's client, its id, and the tags it
+    made sure of."""
+
+    client: Any
+    experiment_id: str
+    tags: dict[str, str]
+
+
+_SET_UP: dict[tuple[str, str], _SetUp] = {}  # (store URI, experiment) -> what was set up
+
+
+def _set_up_experiment(client: Any, uri: str, name: str, wanted: dict[str, str]) -> str:
+    """The experiment's id: made with the ``wanted`` tags if it is not there, else given the
+    ones it lacks and the view grown to this code's (a store made before these tags existed,
+    a metric registered since)."""
+    experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
+    if experiment is None:
+        return str(
+            retrying(
+                "create experiment",
+                lambda: client.create_experiment(
+                    name, artifact_location=artifact_location(uri, name), tags=wanted
+                ),
+            )
+        )
+    missing = {k: v for k, v in wanted.items() if k not in experiment.tags}
+    grown = grown_view(experiment.tags.get(VIEW_TAG))
+    if grown is not None:  # a metric registered since (a plug-in's): its column too
+        missing[VIEW_TAG] = grown
+    for key, value in missing.items():
+        retrying(
+            "tag experiment",
+            functools.partial(client.set_experiment_tag, experiment.experiment_id, key, value),
+        )
+    return str(experiment.experiment_id)
 
 
 @contextlib.contextmanager
