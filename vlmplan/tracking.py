@@ -201,6 +201,7 @@ class Tracker:
         self.run_name = scenario.label
         self.scenario_run_id: str | None = None
         self._writer: Writer | None = None
+        self._recorded: dict[int, Any] | None = None  # recorded_trials, until a trial is logged
 
     def _open_experiment(self, name: str) -> tuple[Any, str]:
         """A client of the store and the experiment's id, made (with the study's tags and view)
@@ -229,13 +230,17 @@ class Tracker:
         return search_all_runs(self.client, self.experiment_id, filter_string)
 
     def recorded_trials(self) -> dict[int, Any]:
-        """Trial index -> the latest finished trial run of this scenario."""
-        return latest_by_trial(
-            self._search(
-                f"tags.`{KIND}` = 'trial' and tags.`{SCENARIO}` = '{self.scenario.key}' "
-                "and attributes.status = 'FINISHED'"
+        """Trial index -> the latest finished trial run of this scenario. Searched once until
+        this job records a trial: the job holds the scenario's lock, so no other writes one
+        (the resume's three questions before the trials ask one search)."""
+        if self._recorded is None:
+            self._recorded = latest_by_trial(
+                self._search(
+                    f"tags.`{KIND}` = 'trial' and tags.`{SCENARIO}` = '{self.scenario.key}' "
+                    "and attributes.status = 'FINISHED'"
+                )
             )
-        )
+        return self._recorded
 
     def done_trials(self) -> set[int]:
         """The trials a plain rerun skips: valid ones, and those the motion stack broke (a
@@ -338,6 +343,7 @@ class Tracker:
         it."""
         if self._writer is None:
             self._writer = Writer(self._write_trial)
+        self._recorded = None
         self._writer.submit(record, tuple(files))
 
     def flush(self) -> None:

@@ -128,3 +128,30 @@ def test_a_new_sqlite_store_is_a_copy_of_the_one_mlflow_made(tmp_path, monkeypat
     assert schema(stores[0]) == schema(stores[1])
     _, _, experiments = schema(stores[1])
     assert experiments == [(0, "Default", "active"), (1, "vlmplan", "active")]
+
+
+def test_a_job_searches_its_recorded_trials_once_before_and_once_after_the_trials(
+    make_cfg, tmp_path, monkeypatch, cache_home
+):
+    """The resume asks three questions of the recorded trials (code versions, done ones, the
+    attempt): one search answers them; the metrics read them again once the trials are in."""
+    from mlflow.tracking import MlflowClient
+
+    from vlmplan.run import run_scenario
+
+    searched: list[str] = []
+    search = MlflowClient.search_runs
+
+    def counting(self, experiment_ids, filter_string="", *args, **kwargs):
+        searched.append(filter_string)
+        return search(self, experiment_ids, filter_string, *args, **kwargs)
+
+    monkeypatch.setattr(MlflowClient, "search_runs", counting)
+    for rerun in ("false", "true"):  # the second job finds the trial and runs it again
+        searched.clear()
+        result = run_scenario(
+            make_cfg("model=oracle", "planner=ol", "trials=1", f"rerun={rerun}"), tmp_path / rerun
+        )
+        assert result.metrics.n_valid == 1
+        trial_searches = [f for f in searched if "'trial'" in f and "FINISHED" in f]
+        assert len(trial_searches) == 2, searched
