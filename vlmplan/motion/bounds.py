@@ -66,14 +66,18 @@ class MoverBounds:
         joint i's axis, a_i its anchor): at the geom's centre c this is exact, and p is within
         the geom's bounding radius rho of c, so |p'| <= |c'| + rho |sum_i dq_i w_i|."""
         d = self.scene.data
-        # Coordinates first, (3, n): each operation then runs along the joints or geoms.
-        centres = d.geom_xpos.take(self.moving, axis=0).T
-        anchors = d.xanchor[self.joint_rows].T
+        n = len(self.moving)
+        # Coordinates first, (3, geoms + joints): each operation runs along geoms and joints;
+        # the geoms' omega x c and the joints' w_i x a_i in one cross product.
         w = (d.xaxis[self.joint_rows] * dq[:, None]).T
         # Joints 1..k move a geom: prefix sums give its angular velocity and sum_i w_i x a_i.
         omega = w.cumsum(1).take(self.deepest, axis=1)
-        v_centre = _cross(omega, centres)
-        v_centre -= _cross(w, anchors).cumsum(1).take(self.deepest, axis=1)
+        points = np.concatenate(
+            (d.geom_xpos.take(self.moving, axis=0).T, d.xanchor[self.joint_rows].T), axis=1
+        )
+        moved = _cross(np.concatenate((omega, w), axis=1), points)
+        v_centre = moved[:, :n]
+        v_centre -= moved[:, n:].cumsum(1).take(self.deepest, axis=1)
         return float((_norms(v_centre) + self.moving_rbound * _norms(omega)).max(initial=0.0))
 
     def accel(self, dq: np.ndarray) -> float:

@@ -98,6 +98,7 @@ class CollisionWorld:
         self.bounds = MoverBounds(scene, joint_rows, len(self.arm_joints))
         self._modes: dict[tuple[str | None, str | None, float], _Mode] = {}
         self._settle: dict[frozenset[str], tuple] = {}
+        self._boxes: dict[tuple[bytes, bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
         self._body_reach, self._chain_reach = reach_bounds(m, self.arm_joints)
 
     def check_mode(self, held: str | None, allowed: str | None = None, margin: float = 0.0) -> None:
@@ -126,16 +127,32 @@ class CollisionWorld:
             held_reach = self._body_reach[:, hand, None] + off + m.geom_rbound[mode.held_geoms]
             reach = np.maximum(mode.reach, held_reach.max(axis=1, initial=0.0))
         self.bounds.set_movers(mode.moving, mode.deepest, mode.moving_rbound, reach)
-        # The obstacles do not move while checking: their world-aligned bounding boxes.
+        self._obstacle_centre, self._obstacle_half = self._obstacle_boxes(mode)
+        self._gap = mode.gap
+
+    def _obstacle_boxes(self, mode: _Mode) -> tuple[np.ndarray, np.ndarray]:
+        """The obstacles' world-aligned bounding boxes (they do not move while checking), as
+        centres and half sizes (3, 1, obstacles): coordinates first, so NumPy's loops run
+        along the obstacles. Kept for the poses they were computed at: most obstacles stay
+        where they are from one sweep to the next, and the same poses give the same boxes."""
+        d = self.scene.data
         ids = mode.obstacles
         rot = d.geom_xmat.take(ids, axis=0).reshape(-1, 3, 3)
-        aabb = mode.obstacle_aabb
-        # Coordinates first, (3, 1, obstacles): NumPy's loops then run along the obstacles.
-        centre = (rot @ aabb[:, :3, None])[:, :, 0]
-        centre += d.geom_xpos.take(ids, axis=0)
-        self._obstacle_centre = centre.T[:, None, :].copy()
-        self._obstacle_half = (np.abs(rot) @ aabb[:, 3:, None])[:, :, 0].T[:, None, :].copy()
-        self._gap = mode.gap
+        pos = d.geom_xpos.take(ids, axis=0)
+        key = (ids.tobytes(), rot.tobytes(), pos.tobytes())
+        cached = self._boxes.get(key)
+        if cached is None:
+            aabb = mode.obstacle_aabb
+            centre = (rot @ aabb[:, :3, None])[:, :, 0]
+            centre += pos
+            half = (np.abs(rot) @ aabb[:, 3:, None])[:, :, 0]
+            if len(self._boxes) >= 64:  # poses of an earlier state: not coming back soon
+                self._boxes.clear()
+            cached = self._boxes[key] = (
+                centre.T[:, None, :].copy(),
+                half.T[:, None, :].copy(),
+            )
+        return cached
 
     def _mode(self, held: str | None, allowed: str | None, margin: float) -> _Mode:
         """What ``check_mode`` sets, for one held object, allowed object and margin."""
@@ -251,9 +268,9 @@ class CollisionWorld:
         d = self.scene.data
         rot = d.geom_xmat.take(self._moving, axis=0).reshape(-1, 3, 3)
         box = self._moving_aabb
-        centre = (rot @ box[:, :3, None])[:, :, 0]
+        centre = np.matmul(rot, box[:, :3, None])[:, :, 0]
         centre += d.geom_xpos.take(self._moving, axis=0)
-        half = (np.abs(rot) @ box[:, 3:, None])[:, :, 0]
+        half = np.matmul(np.abs(rot, out=rot), box[:, 3:, None])[:, :, 0]
         gap = np.subtract(centre.T[:, :, None], self._obstacle_centre, out=self._gap)
         np.abs(gap, out=gap)
         gap -= self._obstacle_half
@@ -288,28 +305,37 @@ class CollisionWorld:
         n = d.ncon
         if n == 0:
             return self.margin, None
-        geom = d.contact.geom[:n]
-        dist = d.contact.dist[:n]
-        first_moves = self._is_mover[geom[:, 0]]
-        mover = np.where(first_moves, geom[:, 0], geom[:, 1])
-        obstacle = np.where(first_moves, geom[:, 1], geom[:, 0])
-        boxes = self._is_box[mover] & self._is_box[obstacle]
+        contact = d.contact
+        geom = contact.geom[:n]
+        dist = contact.dist[:n]
+        boxes = self._is_box[geom[:, 0]] & self._is_box[geom[:, 1]]
         if boxes.any():
+            mover, obstacle = self._sides(geom[boxes])
             dist = dist.copy()
-            dist[boxes] = self._sphere_box_distance(mover[boxes], obstacle[boxes])
+            dist[boxes] = self._sphere_box_distance(mover, obstacle)
             if dist[boxes].min() <= 0.0:
                 m.geom_margin[self._moving] = 0.0
                 try:
                     return 0.0, self.penetration()
                 finally:
                     m.geom_margin[self._moving] = self.margin
-        k = int(np.argmin(dist))
-        if dist[k] < -PENETRATION_TOL:
-            hit = Collision(
-                self.geom_label[mover[k]], self.geom_label[obstacle[k]], float(-dist[k])
-            )
-            return 0.0, hit
-        return max(float(dist[k]), 0.0), None
+        k = int(dist.argmin())
+        nearest = float(dist[k])
+        if nearest < -PENETRATION_TOL:
+            return 0.0, self._collision(geom[k], -nearest)
+        return max(nearest, 0.0), None
+
+    def _sides(self, geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mover and the obstacle of each contact's geom pair (rows of ``geom``)."""
+        first_moves = self._is_mover[geom[:, 0]]
+        mover = np.where(first_moves, geom[:, 0], geom[:, 1])
+        return mover, np.where(first_moves, geom[:, 1], geom[:, 0])
+
+    def _collision(self, pair: np.ndarray, depth: float) -> Collision:
+        """The collision of a contact's geom pair, named as the feedback names them."""
+        g1, g2 = int(pair[0]), int(pair[1])
+        mover, obstacle = (g1, g2) if self._is_mover[g1] else (g2, g1)
+        return Collision(self.geom_label[mover], self.geom_label[obstacle], depth)
 
     def _sphere_box_distance(self, spheres: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """Distance from the bounding spheres of geoms ``spheres`` to the boxes ``boxes``
@@ -333,9 +359,7 @@ class CollisionWorld:
         k = int(np.argmin(dist))
         if dist[k] >= -PENETRATION_TOL:
             return None
-        g1, g2 = (int(g) for g in d.contact.geom[k])
-        mover, obstacle = (g1, g2) if self._is_mover[g1] else (g2, g1)
-        return Collision(self.geom_label[mover], self.geom_label[obstacle], float(-dist[k]))
+        return self._collision(d.contact.geom[k], float(-dist[k]))
 
 
 def _geom_labels(scene: Scene, body_names: list[str]) -> tuple[list[str], np.ndarray, np.ndarray]:

@@ -19,6 +19,11 @@ class Hand:
         self.scene = scene
         self.grip: Grip | None = None
         self.tcp_body = int(scene.model.site_bodyid[scene.tcp_site])  # the TCP's body
+        # Views of the scene's arrays that ``carry`` reads and writes (the data is never
+        # replaced): the TCP body's pose, and per object its position, orientation, velocity.
+        self._tcp_pos = scene.data.xpos[self.tcp_body]
+        self._tcp_quat = scene.data.xquat[self.tcp_body]
+        self._free: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def tcp_pose(self) -> np.ndarray:
         """The TCP's pose at the current kinematics."""
@@ -85,13 +90,15 @@ class Hand:
         grip = self.grip
         assert grip is not None
         scene = self.scene
-        d = scene.data
-        mujoco.mj_kinematics(scene.model, d)
-        body_quat = d.xquat[self.tcp_body]
-        a = scene.obj_qadr[grip.obj]
-        pos = d.qpos[a : a + 3]
-        mujoco.mju_rotVecQuat(pos, grip.body_pos, body_quat)
-        pos += d.xpos[self.tcp_body]
-        mujoco.mju_mulQuat(d.qpos[a + 3 : a + 7], body_quat, grip.body_quat)
-        v = scene.obj_dadr[grip.obj]
-        d.qvel[v : v + 6] = 0.0
+        mujoco.mj_kinematics(scene.model, scene.data)
+        pos, quat, vel = self._free.get(grip.obj) or self._free_views(grip.obj)
+        mujoco.mju_rotVecQuat(pos, grip.body_pos, self._tcp_quat)
+        pos += self._tcp_pos
+        mujoco.mju_mulQuat(quat, self._tcp_quat, grip.body_quat)
+        vel[:] = 0.0
+
+    def _free_views(self, obj: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views of ``obj``'s free-joint position, orientation and velocity (for ``carry``)."""
+        d, a, v = self.scene.data, self.scene.obj_qadr[obj], self.scene.obj_dadr[obj]
+        views = self._free[obj] = (d.qpos[a : a + 3], d.qpos[a + 3 : a + 7], d.qvel[v : v + 6])
+        return views

@@ -13,7 +13,7 @@ from vlmplan.motion.collision import Collision, CollisionWorld
 from vlmplan.motion.hand import Hand
 from vlmplan.motion.plans import Plan, Rejected
 from vlmplan.motion.timing import SegmentTimer
-from vlmplan.tasks.scene import Scene
+from vlmplan.tasks.scene import Scene, as_slice
 
 SWEEP_STEP = 0.008  # m: no point of the movers moves further between two collision checks...
 CLEAR_MARGIN = 0.02  # m: ...unless it is further than that from everything (MuJoCo's margin)
@@ -30,6 +30,10 @@ class Sweeper:
         self.world = world
         self.timer = timer
         self.hand = hand
+        # The arm's joint positions as a view of the scene's (``piece`` writes its steps there).
+        rows = as_slice(scene.arm_qadr)
+        self._arm_qpos = scene.data.qpos[rows] if isinstance(rows, slice) else None
+        self._step_q = np.empty(len(scene.arm_qadr))
 
     def film(self, plan: Plan, fps: float) -> list[np.ndarray]:
         """The executed motion as full configurations sampled every 1/fps seconds of robot
@@ -102,6 +106,7 @@ class Sweeper:
         accel = bounds.accel(delta)
         speed = f_ref = -1.0  # read when first needed
         f = 0.0
+        self.scene.set_arm(qa)  # at rest; the steps below write the positions only
         while f < 1.0:
             step = max(SWEEP_STEP, clearance)
             h = step / travel
@@ -112,12 +117,21 @@ class Sweeper:
                 # The largest h with v h + accel h^2 / 2 <= step.
                 h = max(h, 2.0 * step / (v + math.sqrt(v * v + 2.0 * accel * step)))
             f = 1.0 if f + h >= 1.0 else f + h
-            self.scene.set_arm(qa + delta * f)
+            self._set_arm_at(qa, delta, f)
             self.kinematics(held)
             clearance, hit = world.probe(near=clearance < CLEAR_MARGIN)
             if hit is not None:
                 raise Rejected(_collision_message(hit, doing), COLLISION, hit.obstacle)
         return clearance
+
+    def _set_arm_at(self, qa: np.ndarray, delta: np.ndarray, f: float) -> None:
+        """The arm at qa + delta f, as ``scene.set_arm`` puts it there but without a temporary
+        array or writing the velocities (``piece`` zeroed them)."""
+        if self._arm_qpos is None:
+            self.scene.set_arm(qa + delta * f)
+            return
+        np.multiply(delta, f, out=self._step_q)
+        np.add(qa, self._step_q, out=self._arm_qpos)
 
     def kinematics(self, held: str | None) -> None:
         """Forward kinematics of the current configuration, the held object moved with the hand."""

@@ -77,6 +77,7 @@ class SegmentTimer:
         from ruckig import InputParameter, Ruckig
 
         self.limits = limits
+        self._limits = np.stack([limits.velocity, limits.acceleration, limits.jerk])  # (3, 7)
         self._otg = Ruckig(1)
         self._inp = InputParameter(1)
         self._inp.current_position = [0.0]
@@ -93,17 +94,19 @@ class SegmentTimer:
         from ruckig import Result, Trajectory
 
         waypoints = np.asarray(waypoints, dtype=float)
-        if not np.all(np.isfinite(waypoints)):
+        if not np.isfinite(waypoints).all():
             raise TimingError("a path has non-finite joint positions")
         rates = np.abs(np.diff(waypoints, axis=0)).max(axis=0) * (len(waypoints) - 1)  # max |dq/ds|
         if float(rates.max()) < 1e-12:
             return Segment(waypoints, 0.0, None)
         moving = rates > 1e-12
-        lim = self.limits
+        # Each limit over the moving joints' rates, all three at once (usually every joint moves).
+        ratios = self._limits / rates if moving.all() else self._limits[:, moving] / rates[moving]
+        velocity, acceleration, jerk = ratios.min(axis=1).tolist()
         inp = self._inp
-        inp.max_velocity = [float(np.min(lim.velocity[moving] / rates[moving]))]
-        inp.max_acceleration = [float(np.min(lim.acceleration[moving] / rates[moving]))]
-        inp.max_jerk = [float(np.min(lim.jerk[moving] / rates[moving]))]
+        inp.max_velocity = [velocity]
+        inp.max_acceleration = [acceleration]
+        inp.max_jerk = [jerk]
         trajectory = Trajectory(1)
         result = self._otg.calculate(inp, trajectory)
         if result not in (Result.Working, Result.Finished):
