@@ -31,6 +31,25 @@ class NumpyChain:
         # (R_j = R_pre_j @ rot(axis_j, q_j)).
         self._pre_t = self._pre[:, :3, 3].copy()
         self._pre_r = self._pre[:, :3, :3].copy()
+        self._signed_terms = _signed_terms(self._pre_r) if self._z_axes else None
+
+    def _joint_rotations(self, q: np.ndarray) -> np.ndarray:
+        """(B, n, 3, 3): R_pre_j @ rot(axis_j, q_j) for every joint.
+
+        Where every axis is +z and every R_pre_j a signed permutation (entries exactly 0 and
+        +-1, as the Panda's), entry (i, k) of the product is exactly a c_j + b s_j + e with a,
+        b, e in {0, +-1}, one of them non-zero: the matrix product's single non-zero product,
+        exact, plus exact zeros (at most one of a, b, e is non-zero); where all are zero, +0, as
+        the product's sum from +0 gives (bit for bit the same on random and home poses).
+        So the same numbers in three NumPy operations, not a 3x3 product per joint and pose."""
+        if self._signed_terms is None:
+            return self._pre_r @ self._rotations(q)
+        a, b, e = self._signed_terms
+        theta = q[:, self.joint_of, None, None]
+        out = np.cos(theta) * a
+        out += np.sin(theta) * b
+        out += e
+        return out
 
     @classmethod
     def of_chain(cls, chain: Any) -> NumpyChain:
@@ -99,7 +118,7 @@ class NumpyChain:
         # rotation. Their running products are the frames after each joint (n, B, 4, 4); a
         # frame's origin is its joint's anchor, and its rotation carries the joint's axis.
         local = np.empty((batch, n, 4, 4))
-        local[..., :3, :3] = self._pre_r @ self._rotations(q)
+        local[..., :3, :3] = self._joint_rotations(q)
         local[..., :3, 3] = self._pre_t
         local[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
         frames = np.empty((n, batch, 4, 4))
@@ -119,3 +138,19 @@ class NumpyChain:
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         return self.fk_jacobian(q)[0]
+
+
+def _signed_terms(pre_r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """For rotations ``pre_r`` (n, 3, 3) that are signed permutations (exactly 0 and +-1):
+    the coefficients a, b, e (n, 3, 3) with pre_r @ rot_z(q) = a cos q + b sin q + e, where
+    each entry has one non-zero coefficient (``NumpyChain._joint_rotations``); else None."""
+    exact = np.isin(pre_r, (0.0, 1.0, -1.0)).all()
+    ones = np.abs(pre_r)
+    if not (exact and (ones.sum(axis=1) == 1).all() and (ones.sum(axis=2) == 1).all()):
+        return None
+    # rot_z(q) = cos q C + sin q S + Z, with C, S, Z these constant matrices.
+    c_part = np.diag([1.0, 1.0, 0.0])
+    s_part = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    z_part = np.diag([0.0, 0.0, 1.0])
+    # Signed permutations times 0/+-1 matrices: exact; +0.0 turns -0 into +0.
+    return tuple(pre_r @ part + 0.0 for part in (c_part, s_part, z_part))  # type: ignore[return-value]

@@ -140,7 +140,7 @@ class PandaKinematics:
         low, high = self.lower + 1e-9, self.upper - 1e-9
         for it in range(max_iter):
             pose, jac = self.fast.fk_jacobian(q)
-            task_err[:, :3] = t_pos - pose[:, :3, 3]
+            np.subtract(t_pos, pose[:, :3, 3], out=task_err[:, :3])
             # sum_i r_i x t_i over the columns of the two rotations, as vee(T R^T - R T^T) / 2.
             x = t_rot @ pose[:, :3, :3].transpose(0, 2, 1)
             e_rot = task_err[:, 3:]
@@ -152,8 +152,9 @@ class PandaKinematics:
             done = (pos_err < POS_TOL) & (rot_err < ROT_TOL)
             score = pos_err + 0.1 * rot_err
             history.append(score)
-            stalled = score > 0.9 * history[-5] if it >= 8 else np.zeros_like(done)
-            if (done | stalled).all():
+            # Converged, or stalled: no better than 4 iterations before.
+            settled = done | (score > 0.9 * history[-5]) if it >= 8 else done
+            if settled.all():
                 break
             dq = self._dls_step(jac, err, eye, seed - q)
             # A joint pinned at a limit and pushed past it drops out of that row's step.
