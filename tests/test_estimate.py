@@ -114,8 +114,9 @@ def test_estimate_of_a_sweep_sends_nothing_writes_nothing_and_counts_first_answe
     usd = ol["worst"]["prompt_tokens"] * 1e-3 + ol["worst"]["completion_tokens"] * 2e-3
     assert ol["worst"]["usd"] == pytest.approx(usd, rel=1e-3)
     # Hydra's basic launcher: one job after another, and the CL job does not wait for the three
-    # first answers OL asked (each an assumed request's latency)
-    shared_waits = 3 * LATENCY_ASSUMED_S
+    # first answers OL asked (each an assumed request's latency, on trial_workers=auto's 3
+    # threads: min(trials, model.max_concurrency))
+    shared_waits = 3 * LATENCY_ASSUMED_S / 3
     assert data["total"]["worst"]["wall_s"] == pytest.approx(
         ol["worst"]["wall_s"] + cl["worst"]["wall_s"] - shared_waits, abs=0.2
     )

@@ -104,7 +104,9 @@ class Config:
     model: ModelSchema = MISSING  # one of the schemas in vlmplan.models.configs
     planner: Any = MISSING  # a planner class's schema (vlmplan.planners), set by its preset
     trials: int = 50  # how many of the 50 initial conditions, from the first
-    trial_workers: int = 1  # trials of one job run at once (for models behind an API)
+    # trials of one job run at once, in threads; auto: min(trials, model.max_concurrency) for
+    # a model behind an API (one with a max_concurrency), else 1 (resolved_trial_workers)
+    trial_workers: int | str = "auto"
     rerun: bool = False  # true: run again trials already recorded as finished
     max_plan_actions: int = 200  # a longer plan is cut, with a note in the trial record
     env_file: str | None = None  # a .env file with API keys (the environment wins)
@@ -212,8 +214,7 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"trials={cfg.trials} is out of range; allowed: 1 to 50 (initial conditions per task)"
         )
-    if cfg.trial_workers < 1:
-        raise ConfigError(f"trial_workers={cfg.trial_workers} must be at least 1")
+    resolved_trial_workers(cfg)  # raises for a value that is neither auto nor at least 1
     check_planner(cfg.planner)
     for key in ("timeout", "trial_timeout", "retry_budget_s", "retry_after_max_s"):
         if key in cfg.model and not cfg.model[key] > 0:
@@ -237,6 +238,24 @@ def validate(cfg: DictConfig) -> None:
     check_model(cfg.model)
     check_tracking(cfg.tracking)
     check_budget(cfg)
+
+
+def resolved_trial_workers(cfg: DictConfig) -> int:
+    """How many trials of the job run at once: ``trial_workers`` as given, or for ``auto``
+    ``min(trials, model.max_concurrency)`` where the model has a concurrency limit (a model
+    behind an API), else 1 (a scripted model gains nothing from threads, nor a local one on a
+    few cores). The one reading of ``trial_workers``; raises :class:`ConfigError`."""
+    value = cfg.trial_workers
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value)
+    if isinstance(value, str):
+        if value.strip().lower() != "auto":
+            raise ConfigError(f"trial_workers={value!r}; allowed: auto or an integer, at least 1")
+        limit = cfg.model.get("max_concurrency")
+        return 1 if limit is None else max(1, min(int(cfg.trials), int(limit)))
+    if value < 1:
+        raise ConfigError(f"trial_workers={value} must be at least 1 (or auto)")
+    return int(value)
 
 
 def check_budget(cfg: DictConfig) -> None:
@@ -290,6 +309,11 @@ def check_model(model: DictConfig) -> None:
         raise ConfigError(
             f"model.backoff_base_s={model.backoff_base_s} must be 0 or more seconds "
             "(the first retry's wait)"
+        )
+    if "max_concurrency" in model and not model.max_concurrency >= 1:
+        raise ConfigError(
+            f"model.max_concurrency={model.max_concurrency} must be at least 1 (the requests "
+            "a job has in flight under trial_workers=auto)"
         )
     if "max_tokens" in model and not model.max_tokens >= 1:
         raise ConfigError(

@@ -12,8 +12,8 @@ Each job computes its own figures and sends nothing (docs/sweeps.md, "Before spe
 - **completion tokens**: the recorded mean, else ``max_tokens`` (the worst case);
 - **cost**: ``model.price_per_mtok``, else litellm's price table; 0 for a local endpoint
   (``model.api_base``) as the records count it;
-- **time**: at ``trial_workers``, from the recorded latency of the endpoint, else
-  :data:`LATENCY_ASSUMED_S`.
+- **time**: at ``trial_workers`` as the job resolves it (``resolved_trial_workers``), from
+  the recorded latency of the endpoint, else :data:`LATENCY_ASSUMED_S`.
 
 Every planner's first query is the OL answer of its initial condition, asked once per task x
 model x initial condition (``vlmplan/planning/pairing.py``): one already in the first-answer
@@ -40,6 +40,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from vlmplan.config import resolved_trial_workers
 from vlmplan.estimate_inputs import History, PromptCounter, is_litellm, price_per_token
 from vlmplan.planners import build_planner
 from vlmplan.scenario import scenario_of
@@ -214,7 +215,7 @@ def estimate_job(cfg: DictConfig) -> JobEstimate:
     if stored:
         job.notes.append(f"{stored} first answer(s) already in the first-answer store: not sent")
     n = max(1, len(todo))
-    workers = min(int(cfg.trial_workers), n)
+    workers = min(resolved_trial_workers(cfg), n)
     job.first_wait_s = (latency_s(cfg, history) / workers, latency_s(cfg, history, True) / workers)
     job.expected.wall_s = job_wall(cfg, history, job.expected.queries / n, expected_q, len(todo))
     job.worst.wall_s = job_wall(cfg, history, job.worst.queries / n, budget, len(todo), worst=True)
@@ -240,7 +241,7 @@ def job_wall(
     if compute is None:
         compute = COMPUTE_ASSUMED_S
     trial_s = sent * latency + trial_queries * compute
-    workers = min(int(cfg.trial_workers), trials)
+    workers = min(resolved_trial_workers(cfg), trials)
     return STARTUP_ASSUMED_S + max(
         trials * trial_s / workers, trials * trial_queries * compute / COMPUTE_SLOTS_N
     )

@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 import vlmplan.config  # noqa: F401  (installs the model facts scenario_of needs)
 from vlmplan.budget import gated, spend_gate
+from vlmplan.config import resolved_trial_workers
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome, scenario_metrics
 from vlmplan.models import build_model
 from vlmplan.models.base import PlannerModel
@@ -190,6 +191,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
         **job.description(),
         **metrics.as_dict(),
         **job.model.describe(),
+        "trial_workers": resolved_trial_workers(job.cfg),  # how it ran: auto resolved
         "mlflow_run_id": run_id,
     }
     write_atomic(job.out_dir / "scenario.json", json.dumps(scenario_json, indent=2))
@@ -274,7 +276,10 @@ class Trials:
         the queued ones from starting."""
         from tqdm.contrib.logging import logging_redirect_tqdm
 
-        workers = self.job.cfg.trial_workers
+        workers = resolved_trial_workers(self.job.cfg)
+        if todo:
+            log.info("%s: %d trial(s), %d at once (trial_workers=%s)", self.job.scenario.label,
+                     len(todo), min(workers, len(todo)), self.job.cfg.trial_workers)  # fmt: skip
         with logging_redirect_tqdm():  # log lines print above the bar instead of through it
             if workers == 1:
                 done = [self.one(i) for i in todo]

@@ -55,6 +55,7 @@ MODEL_NOT_MEASURED = (
     "retry_after_max_s",
     "price_per_mtok",
     "api_key_env",
+    "max_concurrency",
     "tracking_uri",
     "expect_env",
     "expect_planner",

@@ -51,6 +51,9 @@ class LiteLLMConfig(ModelSchema):
     # the provider's own default (Gemini 2.5 Flash: dynamic), e.g. model.thinking_budget=null
     thinking_budget: int | None = None
     images: bool = True  # send the two views; a text-only model drops them
+    # requests one job has in flight under trial_workers=auto (the default), which runs
+    # min(trials, max_concurrency) trials at once: lower it to the provider's limit
+    max_concurrency: int = 16
 
 
 @dataclass

@@ -101,6 +101,7 @@ class LiteLLMModel(ModelBase):
         max_tokens: int,
         thinking_budget: int | None,
         images: bool,
+        max_concurrency: int,
         **common: Any,
     ) -> None:
         """The fields of :class:`~vlmplan.models.configs.LiteLLMConfig`, which holds their
@@ -117,6 +118,7 @@ class LiteLLMModel(ModelBase):
         self.max_tokens = int(max_tokens)
         self.thinking_budget = int(thinking_budget) if thinking_budget is not None else None
         self.takes_images = bool(images)
+        self.max_concurrency = int(max_concurrency)  # read by trial_workers=auto, from the config
         self.backoff_base_s = float(backoff_base_s)
         self.retry_budget_s = float(retry_budget_s)
         self.retry_after_max_s = float(retry_after_max_s)
