@@ -79,21 +79,24 @@ class ApproachSearch:
         for (i, q_above), rate in zip(found, along, strict=True):
             pose = low_poses[i]
             n = max(2, math.ceil((top_z - pose[2, 3]) / VERTICAL_STEP) + 1)
-            for z in np.linspace(pose[2, 3], top_z, n):
-                level = pose.copy()
-                level[2, 3] = z
-                targets.append(level)
-                seeds.append(np.clip(q_above + rate * (z - top_z), self.kin.lower, self.kin.upper))
-                owners.append(i)
-        sol = self.kin.solve(np.stack(targets), np.stack(seeds))
-        owners_arr = np.asarray(owners)
+            zs = np.linspace(pose[2, 3], top_z, n)
+            levels = np.repeat(pose[None], n, axis=0)
+            levels[:, 2, 3] = zs
+            targets.append(levels)
+            # Each level's seed: the above solution moved along its vertical, within the limits.
+            seeds.append(q_above + rate * (zs - top_z)[:, None])
+            owners.append(np.full(n, i))
+        seed = np.concatenate(seeds)
+        np.clip(seed, self.kin.lower, self.kin.upper, out=seed)
+        sol = self.kin.solve(np.concatenate(targets), seed)
+        owners_arr = np.concatenate(owners)
         out = []
         for i, _ in found:
             rows = np.flatnonzero(owners_arr == i)
             path = self._straighten(sol.q[rows], low_poses[i]) if sol.ok[rows].all() else None
             if path is None:  # a hard case (near the base, a joint at its limit): level by level
                 path = self._walk_down(
-                    low_poses[i], sol.q[rows[-1]] if sol.ok[rows[-1]] else seeds[rows[-1]], top_z
+                    low_poses[i], sol.q[rows[-1]] if sol.ok[rows[-1]] else seed[rows[-1]], top_z
                 )
             if path is not None:
                 out.append((i, path))
