@@ -175,6 +175,8 @@ class ViewCache:
 
 
 def _decoded(png: bytes) -> np.ndarray:
+    """The pixels of a PNG this project wrote (RGB: no conversion, no copy of the decode)."""
     from PIL import Image
 
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    image = Image.open(io.BytesIO(png))
+    return np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
