@@ -57,6 +57,7 @@ def run_200_trials(tmp_path) -> list[float]:
             cfg = compose_config(
                 [f"env={task_id}", "model=litellm", "model.name=openai/test-model",
                  f"model.api_base={server.url}/v1", "planner=ol", "trials=50", "rerun=true",
+                 "trial_workers=1",  # one runner: what grows per trial, not threads warming up
                  f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}", f"cache.dir={tmp_path / 'cache'}"]
             )  # fmt: skip
             run_scenario(cfg, tmp_path / task_id, on_trial=lambda r, i: samples.append(rss_mb()))
