@@ -147,14 +147,12 @@ def mlflow_job_trial(tmp: Path, rounds: int, code: Path | None) -> dict[str, flo
 
 
 def first_request(tmp: Path, rounds: int, code: Path | None) -> dict[str, float]:
-    args = [sys.executable, str(ROOT / "bench" / "startup.py")]
-    if code is not None:
-        args.append(f"--code={code}")
-    firsts = []
-    for _ in range(rounds):
-        out = subprocess.run(args, check=True, capture_output=True, text=True, cwd=tmp)
-        firsts.append(json.loads(out.stdout.strip().splitlines()[-1])["first_request_s"])
-    return {"first_request_s": statistics.median(firsts)}
+    """bench/startup.py's median over ``rounds`` runs."""
+    args = [sys.executable, str(ROOT / "bench" / "startup.py"), f"--rounds={rounds}"]
+    args += ["--code", str(code or ROOT)]
+    out = subprocess.run(args, check=True, capture_output=True, text=True, cwd=tmp.parent)
+    median = json.loads(out.stdout.strip().splitlines()[-1])["median"]
+    return {"first_request_s": median["first_request_s"], "first_job_wall_s": median["wall_s"]}
 
 
 def motion(tmp: Path, code: Path | None) -> dict[str, float]:

@@ -85,3 +85,31 @@ def test_bench_motion_prints_one_json_line(tmp_path):
         "robot_s",
     }
     assert result["actions"] >= 50 and result["succeeded"] == result["actions"]
+
+
+@pytest.mark.slow
+def test_bench_figures_print_each_row_against_its_baseline(tmp_path):
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "figures.py"),
+            "--rows",
+            "tracking_1trial,first_request",
+            "--rounds",
+            "1",
+            "--json",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=True,
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    figures, ratios = result["figures"], result["ratios"]
+    assert figures["tracking_on_s"] > 0 and figures["tracking_off_s"] > 0
+    assert set(ratios) == {"tracking_adds_s", "first_request_s"}
+    for name, row in ratios.items():
+        assert row["measured"] == figures[name]
+        assert row["vs_baseline"] == pytest.approx(row["measured"] / row["baseline"])
+        assert row["met"] == (row["measured"] <= row["goal"])
