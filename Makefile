@@ -60,6 +60,7 @@ lint: install
 bench: install
 	$(PY) bench/run.py --json
 	$(PY) bench/estimate.py --json  # the estimate's accuracy (issue #29)
+	$(PY) bench/figures.py --json   # issue #30's rows, whole commands, as ratios against their baselines
 
 local: install
 	$(PY) -m pip install --quiet -e '.[local]'
