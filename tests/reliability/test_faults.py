@@ -100,6 +100,7 @@ def faulty_sweep(tmp_path_factory):
             [sys.executable, "-m", "vlmplan", "-m", "env=cube_easy", "model=gpt-4.1-mini",
              f"model.api_base={server.url}/v1", "model.timeout=1", "model.num_retries=1",
              "planner=ol,cl_short", f"trials={TRIALS}", f"env_file={work / 'keys.env'}",
+             "trial_workers=1",  # the faults go to the prompts in the order they arrive
              f"cache.dir={work / 'cache'}", "record.video=true"],
             cwd=work, capture_output=True, text=True, timeout=600, env=env,
         )  # fmt: skip

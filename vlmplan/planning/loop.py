@@ -94,7 +94,11 @@ class TrialRunner:
         return self._renderer().views(data)
 
     def close(self) -> None:
-        """Nothing of the runner's own is left open (the shared renderer closes at exit)."""
+        """Nothing of the runner's own is left open (the shared renderer closes at exit), and
+        its asker no longer holds it (``draw`` is this runner's method): the runner, its scene
+        and their copy of the task's model (about 60 MB) go when the job lets go of them, not
+        at some later collection of reference cycles."""
+        self.asker.draw = _closed
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:
@@ -282,6 +286,10 @@ class TrialRunner:
         return scene.held is None and all(
             scene.receptacle_of(o) is not None for o in self.task.object_names
         )
+
+
+def _closed(data: object) -> Views:
+    raise RuntimeError("this trial runner is closed")
 
 
 def _gif(frames: list, fps: float) -> bytes:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from vlmplan.concurrency import once
 from vlmplan.render import PNG_FORMAT, SharedRenderer, Views
 from vlmplan.sqlite_table import Layout, SqliteTable
 
@@ -84,15 +85,18 @@ def drawn_state(data: Any) -> bytes:
     return digest.digest()
 
 
+@once
 def renderer_identity(renderer: SharedRenderer) -> bytes:
     """The digest of what a renderer draws with: its model as MuJoCo saves it (after the
-    lighting is set), its size, its GL and MuJoCo's version, and the PNG encoding."""
+    lighting is set), its size, its GL and MuJoCo's version, and the PNG encoding. Once per
+    renderer and process (saving a model with its textures takes ~20 ms and 60 MB)."""
     import mujoco
 
     model = renderer.drawn_model
     buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
     mujoco.mj_saveModel(model, None, buffer)
     digest = hashlib.sha256(buffer.data)
+    del buffer
     parts = (renderer.width, renderer.height, renderer.gl_name, mujoco.__version__, PNG_FORMAT)
     digest.update(repr(parts).encode("utf-8"))
     return digest.digest()
@@ -107,7 +111,6 @@ class ViewCache:
         self.hits = self.misses = 0
         self._lock = threading.Lock()
         self._puts = 0
-        self._identities: dict[int, bytes] = {}
 
     def close(self) -> None:
         self.table.close()
@@ -115,19 +118,13 @@ class ViewCache:
     def views(self, renderer: SharedRenderer, data: Any) -> Views:
         """The views of ``data``: stored ones where this state was drawn before, else drawn
         (and stored)."""
-        key = hashlib.sha256(self._identity(renderer) + drawn_state(data)).hexdigest()
+        key = hashlib.sha256(renderer_identity(renderer) + drawn_state(data)).hexdigest()
         stored = self._get(key)
         if stored is not None:
             return stored
         views = renderer.views(data)
         self._put(key, views)
         return views
-
-    def _identity(self, renderer: SharedRenderer) -> bytes:
-        with self._lock:  # once per renderer: saving a model with its textures takes ~20 ms
-            if id(renderer) not in self._identities:
-                self._identities[id(renderer)] = renderer_identity(renderer)
-            return self._identities[id(renderer)]
 
     def _get(self, key: str) -> Views | None:
         def read(db: Any) -> Any:
