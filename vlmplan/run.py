@@ -179,6 +179,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
         trials.close()
         if tracker is not None:
             tracker.close()
+        _give_back_memory()
     outcomes: list[TrialOutcome] | list[TrialRecord] = records
     if tracker is not None:
         outcomes = tracker.scenario_outcomes()  # every trial under the key, whatever `trials`
@@ -226,6 +227,20 @@ def _todo(job: Job, tracker: Tracker | None) -> list[int]:
     # Also with nothing left to run: the scenario run is finished with its metrics.
     tracker.resume_or_start_scenario(cfg.rerun)
     return todo
+
+
+def _give_back_memory() -> None:
+    """Return the heap a job freed to the system (glibc's ``malloc_trim``; nothing elsewhere):
+    a job's views, PNGs and blobs come and go in pieces of hundreds of KB, and the next job of
+    a sweep's process would otherwise find its memory scattered among them."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        return
 
 
 def _view_cache(job: Job) -> ViewCache | None:
