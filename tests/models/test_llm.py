@@ -211,3 +211,19 @@ def test_requests_reuse_their_threads(tmp_path):
         for i in range(20):
             model.complete(Query(messages(f"x{i}", None), None))
     assert request_threads() == before
+
+
+def test_litellm_refers_to_the_messages_instead_of_copying_their_images_for_its_log():
+    """litellm builds a logging record per request; by default it copies the messages with
+    each base64 image cut short, scanning every string under the interpreter lock (4 % of a
+    sweep's held lock, profiled). No callback of ours reads the record: vlmplan sets
+    MAX_BASE64_LENGTH_FOR_LOGGING=0 before the import, so the record holds the messages as
+    they are (a user's own setting wins)."""
+    from vlmplan.models.llm import import_litellm
+
+    import_litellm()
+    from litellm.litellm_core_utils.logging_utils import truncate_base64_in_messages
+
+    image = {"type": "image_url", "image_url": {"url": "data:image/png;base64," + "A" * 10_000}}
+    messages = [{"role": "user", "content": [{"type": "text", "text": "x"}, image]}]
+    assert truncate_base64_in_messages(messages) is messages

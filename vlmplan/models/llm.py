@@ -57,6 +57,10 @@ def import_litellm() -> ModuleType:
     with _import_lock:
         os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
         os.environ.setdefault("LITELLM_LOG", "ERROR")
+        # litellm copies every request's messages for its logging record with each base64
+        # image cut short, a scan of every string, under the interpreter lock, for a record no
+        # callback of ours reads (0: the record refers to the messages as they are)
+        os.environ.setdefault("MAX_BASE64_LENGTH_FOR_LOGGING", "0")
         import litellm
 
         litellm.suppress_debug_info = True
