@@ -452,14 +452,21 @@ def _set_up_experiment(client: Any, uri: str, name: str, wanted: dict[str, str])
     a metric registered since)."""
     experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
     if experiment is None:
-        return str(
-            retrying(
-                "create experiment",
-                lambda: client.create_experiment(
-                    name, artifact_location=artifact_location(uri, name), tags=wanted
-                ),
+        try:
+            return str(
+                retrying(
+                    "create experiment",
+                    lambda: client.create_experiment(
+                        name, artifact_location=artifact_location(uri, name), tags=wanted
+                    ),
+                )
             )
-        )
+        except Exception as err:  # made meanwhile by another process (a tracking server's)
+            if getattr(err, "error_code", None) != "RESOURCE_ALREADY_EXISTS":
+                raise
+            experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
+            if experiment is None:
+                raise
     missing = {k: v for k, v in wanted.items() if k not in experiment.tags}
     grown = grown_view(experiment.tags.get(VIEW_TAG))
     if grown is not None:  # a metric registered since (a plug-in's): its column too
