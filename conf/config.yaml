@@ -8,6 +8,7 @@ defaults:
   - horizon: null     # horizon=full|half|short overrides the planner preset
   - warm_start: null  # warm_start=on|off likewise
   - override hydra/job_logging: vlmplan
+  - override hydra/launcher: parallel  # a sweep's jobs in parallel processes (vlmplan/lanes.py)
 
 # Every other key and its default is in the schema, vlmplan/config.py (written once, there):
 # trials, trial_workers, rerun, max_plan_actions, env_file, tracking.*, resume.*, cache.*,

@@ -93,6 +93,7 @@ def test_estimate_of_a_sweep_sends_nothing_writes_nothing_and_counts_first_answe
             f"hydra.sweep.dir={tmp_path / 'multirun'}",
             "estimate=true",
             f"estimate.out={out}",
+            "hydra/launcher=basic",
         )
         assert result.returncode == 0, result.stderr[-3000:]
         assert len(server.requests) == 0  # nothing sent
@@ -121,6 +122,21 @@ def test_estimate_of_a_sweep_sends_nothing_writes_nothing_and_counts_first_answe
         ol["worst"]["wall_s"] + cl["worst"]["wall_s"] - shared_waits, abs=0.2
     )
     assert "TOTAL" in result.stdout and "nothing was sent" in result.stdout
+    # the default launcher, two processes: the jobs run side by side, and the CL job asks or
+    # waits for its first answers itself (auto still has 3 threads: 16 shared by two jobs is 8)
+    side = tmp_path / "side.json"
+    with oracle_server({}) as server:
+        both = vlmplan(tmp_path, "-m", "env=cube_easy", "planner=ol,cl_short", "trials=3",
+                       *litellm_args(server, tmp_path), "hydra.launcher.n_jobs=2",
+                       f"hydra.sweep.dir={tmp_path / 'side'}", "estimate=true",
+                       f"estimate.out={side}")  # fmt: skip
+        assert both.returncode == 0, both.stderr[-3000:]
+        assert len(server.requests) == 0
+    parallel = json.loads(side.read_text())
+    assert parallel["total"]["worst"]["queries"] == data["total"]["worst"]["queries"]
+    assert parallel["total"]["worst"]["wall_s"] == pytest.approx(
+        max(ol["worst"]["wall_s"], cl["worst"]["wall_s"]), abs=0.2
+    )
     # the same sweep folder again, one planner: its total is this command's job alone
     with oracle_server({}) as server:
         again = vlmplan(tmp_path, "-m", "env=cube_easy", "planner=ol", "trials=3",

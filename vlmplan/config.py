@@ -104,8 +104,9 @@ class Config:
     model: ModelSchema = MISSING  # one of the schemas in vlmplan.models.configs
     planner: Any = MISSING  # a planner class's schema (vlmplan.planners), set by its preset
     trials: int = 50  # how many of the 50 initial conditions, from the first
-    # trials of one job run at once, in threads; auto: min(trials, model.max_concurrency) for
-    # a model behind an API (one with a max_concurrency), else 1 (resolved_trial_workers)
+    # trials of one job run at once, in threads; auto: for a model behind an API (one with a
+    # max_concurrency) min(trials, max_concurrency // the jobs running at once on this machine),
+    # else 1 (resolved_trial_workers, vlmplan/lanes.py)
     trial_workers: int | str = "auto"
     rerun: bool = False  # true: run again trials already recorded as finished
     max_plan_actions: int = 200  # a longer plan is cut, with a note in the trial record
@@ -187,9 +188,11 @@ def install_facts() -> None:
 
 
 def register_configs() -> None:
+    from vlmplan import lanes
     from vlmplan.jobdir import register_resolvers
 
     register_resolvers()  # the job folders' ${vlmplan.pid:} and ${vlmplan.model_dir:}
+    lanes.register_resolver()  # the default launcher's ${vlmplan.jobs:}
     install_facts()
     planners.load_all()
     planners.register_schemas()  # planner/<schema>_schema, which the presets name
@@ -240,11 +243,13 @@ def validate(cfg: DictConfig) -> None:
     check_budget(cfg)
 
 
-def resolved_trial_workers(cfg: DictConfig) -> int:
+def resolved_trial_workers(cfg: DictConfig, lanes: int | None = None) -> int:
     """How many trials of the job run at once: ``trial_workers`` as given, or for ``auto``
-    ``min(trials, model.max_concurrency)`` where the model has a concurrency limit (a model
-    behind an API), else 1 (a scripted model gains nothing from threads, nor a local one on a
-    few cores). The one reading of ``trial_workers``; raises :class:`ConfigError`."""
+    ``min(trials, model.max_concurrency // lanes)`` (at least 1) where the model has a
+    concurrency limit (a model behind an API), else 1 (a scripted model gains nothing from
+    threads, nor a local one on a few cores). ``lanes``: the jobs of the sweep that run at once
+    on this machine and share the limit (default: the launcher's, ``lanes.local_lanes``). The
+    one reading of ``trial_workers``; raises :class:`ConfigError`."""
     value = cfg.trial_workers
     if isinstance(value, str) and value.strip().isdigit():
         value = int(value)
@@ -252,7 +257,13 @@ def resolved_trial_workers(cfg: DictConfig) -> int:
         if value.strip().lower() != "auto":
             raise ConfigError(f"trial_workers={value!r}; allowed: auto or an integer, at least 1")
         limit = cfg.model.get("max_concurrency")
-        return 1 if limit is None else max(1, min(int(cfg.trials), int(limit)))
+        if limit is None:
+            return 1
+        if lanes is None:
+            from vlmplan.lanes import local_lanes
+
+            lanes = local_lanes()
+        return max(1, min(int(cfg.trials), int(limit) // max(1, lanes)))
     if value < 1:
         raise ConfigError(f"trial_workers={value} must be at least 1 (or auto)")
     return int(value)
@@ -313,7 +324,7 @@ def check_model(model: DictConfig) -> None:
     if "max_concurrency" in model and not model.max_concurrency >= 1:
         raise ConfigError(
             f"model.max_concurrency={model.max_concurrency} must be at least 1 (the requests "
-            "a job has in flight under trial_workers=auto)"
+            "this machine's jobs have in flight together under trial_workers=auto)"
         )
     if "max_tokens" in model and not model.max_tokens >= 1:
         raise ConfigError(

@@ -30,7 +30,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import shutil
 import threading
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from omegaconf import DictConfig
 
 from vlmplan.config import resolved_trial_workers
 from vlmplan.estimate_inputs import History, PromptCounter, is_litellm, price_per_token
+from vlmplan.lanes import launcher_lanes
 from vlmplan.planners import build_planner
 from vlmplan.scenario import scenario_of
 from vlmplan.tasks import get_task
@@ -311,21 +311,6 @@ def makespan(durations: list[float], lanes: int) -> float:
     for duration in durations:
         free[free.index(min(free))] += duration
     return max(free)
-
-
-def launcher_lanes(hydra_cfg: Any) -> tuple[int, str]:
-    """How many jobs the sweep's launcher runs at once, and how that was decided."""
-    launcher = hydra_cfg.launcher
-    target = str(launcher.get("_target_", ""))
-    if "joblib" in target.lower():
-        n = int(launcher.get("n_jobs", -1) or -1)
-        cpus = os.cpu_count() or 1
-        return (n if n > 0 else max(1, cpus + 1 + n)), f"joblib, n_jobs={n}"
-    if "submitit" in target.lower():
-        return int(launcher.get("array_parallelism", 256)), "submitit, array_parallelism"
-    if "ray" in target.lower():
-        return 10**6, "Ray: every job at once (the cluster's size is not known here)"
-    return 1, "one job after another (Hydra's basic launcher)"
 
 
 def report(jobs: list[JobEstimate], lanes: int, how: str) -> tuple[str, dict[str, Any]]:

@@ -118,16 +118,23 @@ def test_a_rerun_runs_again_the_trials_the_service_broke(
     assert table[["n_valid", "n_invalid"]].values.tolist() == [[2, 0]]
 
 
-def test_a_refused_key_stops_the_job_at_once(tmp_path):
+@pytest.mark.parametrize(
+    ("launcher", "at_once"),
+    [("hydra/launcher=basic", 1), ("hydra.launcher.n_jobs=2", 2)],  # the default: joblib
+)
+def test_a_refused_key_stops_the_sweep_at_once(tmp_path, launcher, at_once):
     with FakeServer(lambda body, n: (401, {"error": {"message": "invalid api key"}})) as server:
         env = {**os.environ, "OPENAI_API_KEY": "sk-wrong-key-for-this-test"}
         run = vlmplan(
             tmp_path, "-m", "model=gpt-4.1-mini", f"model.api_base={server.url}/v1",
-            "model.images=false", "planner=ol,cl_short", "trials=10", "trial_workers=2", env=env,
+            "model.images=false", "planner=ol,cl_short,cl_half", "trials=10", "trial_workers=2",
+            launcher, f"hydra.sweep.dir={tmp_path / 'sweep'}", env=env,
         )  # fmt: skip
     assert run.returncode == 3, run.stderr[-2000:]
     assert "the key was refused" in run.stderr and "OPENAI_API_KEY" in run.stderr
-    assert len(server.requests) <= 2  # the first job's first trials, not 2 x 10 trials
+    # the first trials of the jobs running at once, not 3 x 10 trials: no later job starts
+    assert len(server.requests) <= 2 * at_once
+    assert len(list((tmp_path / "sweep").glob("[0-9]_*"))) <= at_once
 
 
 # -- 2. interrupted and concurrent jobs ----------------------------------------------------------
