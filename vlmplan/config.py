@@ -104,9 +104,9 @@ class Config:
     model: ModelSchema = MISSING  # one of the schemas in vlmplan.models.configs
     planner: Any = MISSING  # a planner class's schema (vlmplan.planners), set by its preset
     trials: int = 50  # how many of the 50 initial conditions, from the first
-    # trials of one job run at once, in threads; auto: for a model behind an API (one with a
-    # max_concurrency) min(trials, max_concurrency // the jobs running at once on this machine),
-    # else 1 (resolved_trial_workers, vlmplan/lanes.py)
+    # trials of one job run at once, in threads; auto: min(trials, model.max_concurrency) for
+    # a model behind an API (one with a max_concurrency), whose requests in flight the jobs
+    # running at once on this machine share (auto_in_flight), else 1 (resolved_trial_workers)
     trial_workers: int | str = "auto"
     rerun: bool = False  # true: run again trials already recorded as finished
     max_plan_actions: int = 200  # a longer plan is cut, with a note in the trial record
@@ -243,13 +243,11 @@ def validate(cfg: DictConfig) -> None:
     check_budget(cfg)
 
 
-def resolved_trial_workers(cfg: DictConfig, lanes: int | None = None) -> int:
+def resolved_trial_workers(cfg: DictConfig) -> int:
     """How many trials of the job run at once: ``trial_workers`` as given, or for ``auto``
-    ``min(trials, model.max_concurrency // lanes)`` (at least 1) where the model has a
-    concurrency limit (a model behind an API), else 1 (a scripted model gains nothing from
-    threads, nor a local one on a few cores). ``lanes``: the jobs of the sweep that run at once
-    on this machine and share the limit (default: the launcher's, ``lanes.local_lanes``). The
-    one reading of ``trial_workers``; raises :class:`ConfigError`."""
+    ``min(trials, model.max_concurrency)`` where the model has a concurrency limit (a model
+    behind an API), else 1 (a scripted model gains nothing from threads, nor a local one on a
+    few cores). The one reading of ``trial_workers``; raises :class:`ConfigError`."""
     value = cfg.trial_workers
     if isinstance(value, str) and value.strip().isdigit():
         value = int(value)
@@ -257,16 +255,27 @@ def resolved_trial_workers(cfg: DictConfig, lanes: int | None = None) -> int:
         if value.strip().lower() != "auto":
             raise ConfigError(f"trial_workers={value!r}; allowed: auto or an integer, at least 1")
         limit = cfg.model.get("max_concurrency")
-        if limit is None:
-            return 1
-        if lanes is None:
-            from vlmplan.lanes import local_lanes
-
-            lanes = local_lanes()
-        return max(1, min(int(cfg.trials), int(limit) // max(1, lanes)))
+        return 1 if limit is None else max(1, min(int(cfg.trials), int(limit)))
     if value < 1:
         raise ConfigError(f"trial_workers={value} must be at least 1 (or auto)")
     return int(value)
+
+
+def auto_in_flight(cfg: DictConfig, lanes: int | None = None) -> int | None:
+    """The most requests the job has in flight at once under ``trial_workers=auto``: its share
+    of ``model.max_concurrency``, ``max_concurrency // lanes`` (at least 1), where ``lanes``
+    is the number of the sweep's jobs running at once on this machine (default: the
+    launcher's, ``lanes.local_lanes``), so the machine's requests stay within the limit. None
+    (no bound beyond the trial threads) for an integer ``trial_workers`` and for a model
+    without a limit."""
+    limit = cfg.model.get("max_concurrency")
+    if limit is None or str(cfg.trial_workers).strip().lower() != "auto":
+        return None
+    if lanes is None:
+        from vlmplan.lanes import local_lanes
+
+        lanes = local_lanes()
+    return max(1, int(limit) // max(1, lanes))
 
 
 def check_budget(cfg: DictConfig) -> None:

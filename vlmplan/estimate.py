@@ -39,7 +39,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from vlmplan.config import resolved_trial_workers
+from vlmplan.config import auto_in_flight, resolved_trial_workers
 from vlmplan.estimate_inputs import History, PromptCounter, is_litellm, price_per_token
 from vlmplan.lanes import launcher_lanes
 from vlmplan.planners import build_planner
@@ -215,7 +215,7 @@ def estimate_job(cfg: DictConfig) -> JobEstimate:
     if stored:
         job.notes.append(f"{stored} first answer(s) already in the first-answer store: not sent")
     n = max(1, len(todo))
-    workers = min(resolved_trial_workers(cfg), n)
+    workers = min(resolved_trial_workers(cfg), auto_in_flight(cfg) or n, n)
     job.first_wait_s = (latency_s(cfg, history) / workers, latency_s(cfg, history, True) / workers)
     job.expected.wall_s = job_wall(cfg, history, job.expected.queries / n, expected_q, len(todo))
     job.worst.wall_s = job_wall(cfg, history, job.worst.queries / n, budget, len(todo), worst=True)
@@ -230,8 +230,8 @@ def job_wall(
     trials: int,
     worst: bool = False,
 ) -> float:
-    """A job's duration: its start, then ``trials`` trials on ``trial_workers`` threads, each
-    waiting for the ``sent`` requests it sends (the recorded latency of the endpoint, else
+    """A job's duration: its start, then ``trials`` trials on ``trial_workers`` threads (their
+    requests at most ``auto_in_flight`` at once), each waiting for the ``sent`` requests it sends (the recorded latency of the endpoint, else
     :data:`LATENCY_ASSUMED_S`; none for a model that sends none) and computing for each of
     its ``trial_queries`` queries in one of the process's compute slots."""
     if trials == 0:
@@ -242,8 +242,11 @@ def job_wall(
         compute = COMPUTE_ASSUMED_S
     trial_s = sent * latency + trial_queries * compute
     workers = min(resolved_trial_workers(cfg), trials)
+    in_flight = min(auto_in_flight(cfg) or workers, workers)
     return STARTUP_ASSUMED_S + max(
-        trials * trial_s / workers, trials * trial_queries * compute / COMPUTE_SLOTS_N
+        trials * trial_s / workers,
+        trials * sent * latency / in_flight,  # the job's requests in flight (auto_in_flight)
+        trials * trial_queries * compute / COMPUTE_SLOTS_N,
     )
 
 

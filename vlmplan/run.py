@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 import vlmplan.config  # noqa: F401  (installs the model facts scenario_of needs)
 from vlmplan.budget import gated, spend_gate
-from vlmplan.config import resolved_trial_workers
+from vlmplan.config import auto_in_flight, resolved_trial_workers
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome, scenario_metrics
 from vlmplan.models import build_model
 from vlmplan.models.base import PlannerModel
@@ -193,6 +193,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
         **metrics.as_dict(),
         **job.model.describe(),
         "trial_workers": resolved_trial_workers(job.cfg),  # how it ran: auto resolved
+        "requests_in_flight_max": auto_in_flight(job.cfg),  # auto's share; null: no bound
         "mlflow_run_id": run_id,
     }
     write_atomic(job.out_dir / "scenario.json", json.dumps(scenario_json, indent=2))
@@ -291,11 +292,15 @@ class Trials:
         the queued ones from starting."""
         from tqdm.contrib.logging import logging_redirect_tqdm
 
+        from vlmplan.models.requests import in_flight_at_most
+
         workers = resolved_trial_workers(self.job.cfg)
+        in_flight = auto_in_flight(self.job.cfg)
         if todo:
-            log.info("%s: %d trial(s), %d at once (trial_workers=%s)", self.job.scenario.label,
-                     len(todo), min(workers, len(todo)), self.job.cfg.trial_workers)  # fmt: skip
-        with logging_redirect_tqdm():  # log lines print above the bar instead of through it
+            bound = "" if in_flight is None else f", at most {in_flight} request(s) in flight"
+            log.info("%s: %d trial(s), %d at once (trial_workers=%s)%s", self.job.scenario.label,
+                     len(todo), min(workers, len(todo)), self.job.cfg.trial_workers, bound)  # fmt: skip
+        with logging_redirect_tqdm(), in_flight_at_most(in_flight):  # log lines above the bar
             if workers == 1:
                 done = [self.one(i) for i in todo]
             else:

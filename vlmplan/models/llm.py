@@ -40,7 +40,7 @@ from vlmplan.models.replies import (
     retryable_errors,
     usage_of,
 )
-from vlmplan.models.requests import RequestDeadline, completion_within
+from vlmplan.models.requests import RequestDeadline, completion_within, request_slots
 from vlmplan.retry import Stopped, retry
 
 log = logging.getLogger(__name__)
@@ -200,10 +200,11 @@ class LiteLLMModel(ModelBase):
         )
         kwargs = self._send_kwargs(request)
         start = time.perf_counter()
+        queued = [0.0]  # seconds waited for a free slot: not the endpoint's latency
         try:
             return retry(
                 self.id,
-                lambda: self._attempt(litellm, kwargs, deadline, start),
+                lambda: self._attempt(litellm, kwargs, deadline, start, queued),
                 lambda err: isinstance(err, retryable) and not isinstance(err, fatal),
                 attempts=self.num_retries + 1,
                 within_s=self.retry_budget_s,
@@ -236,12 +237,24 @@ class LiteLLMModel(ModelBase):
         return kwargs
 
     def _attempt(
-        self, litellm: ModuleType, kwargs: dict[str, Any], deadline: float | None, start: float
+        self,
+        litellm: ModuleType,
+        kwargs: dict[str, Any],
+        deadline: float | None,
+        start: float,
+        queued: list[float],
     ) -> Reply:
-        """One request, within ``model.timeout`` and what is left before the deadline; an
-        empty completion raises :class:`EmptyCompletion` (retried)."""
+        """One request, once a slot is free where the job bounds its requests in flight
+        (``requests.in_flight_at_most``, under ``trial_workers=auto``), within
+        ``model.timeout`` and what is left before the deadline; an empty completion raises
+        :class:`EmptyCompletion` (retried). ``queued`` adds up the waits for a slot."""
+        slots = request_slots()
+        if slots is not None:
+            queued[0] += self._take_slot(slots, deadline)
         limit = self.timeout if deadline is None else min(self.timeout, deadline - time.monotonic())
-        response = completion_within(litellm, kwargs, limit)
+        response = completion_within(
+            litellm, kwargs, limit, ended=None if slots is None else slots.release
+        )
         text, finish_reason = content_of(response)
         text = redact(text)  # a key echoed by a server is never stored
         usage, notes = usage_of(getattr(response, "usage", None))
@@ -253,10 +266,22 @@ class LiteLLMModel(ModelBase):
             prompt_tokens=usage[0],
             completion_tokens=usage[1],
             cost_usd=cost,
-            latency_s=time.perf_counter() - start,
+            latency_s=time.perf_counter() - start - queued[0],
             notes=(*notes, *cost_note),
             finish_reason=finish_reason,
         )
+
+    def _take_slot(self, slots: threading.BoundedSemaphore, deadline: float | None) -> float:
+        """Wait for a free request slot, no longer than the trial's deadline (then
+        :class:`RequestDeadline`, which ends the retries); the seconds waited."""
+        begin = time.monotonic()
+        wait = None if deadline is None else max(0.0, deadline - begin)
+        if not slots.acquire(timeout=wait):
+            raise RequestDeadline(
+                "no request slot free before the trial's deadline (the process's requests in "
+                "flight are bounded under trial_workers=auto: model.max_concurrency)"
+            )
+        return time.monotonic() - begin
 
     def _asked_wait(self, err: BaseException) -> float | None:
         """The wait the server's ``Retry-After`` (seconds or an HTTP date) asks for, capped by

@@ -1,10 +1,12 @@
-"""Requests to a model's service on reusable daemon threads, each bounded in wall time."""
+"""Requests to a model's service on reusable daemon threads, each bounded in wall time, and the
+slots that bound how many of them the process has in flight (``trial_workers=auto``)."""
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from types import ModuleType
@@ -56,12 +58,48 @@ class RequestThreads:
 
 REQUESTS = RequestThreads()
 
+_slots: threading.BoundedSemaphore | None = None  # in_flight_at_most's, while its block runs
 
-def completion_within(litellm: ModuleType, kwargs: dict[str, Any], seconds: float) -> Any:
+
+@contextlib.contextmanager
+def in_flight_at_most(n: int | None) -> Iterator[None]:
+    """While the block runs, at most ``n`` requests of this process in flight, however many
+    trial threads ask (``None``: no bound). A request takes a slot before it is sent and gives
+    it back when it ends, also one left to end on its own past its deadline. A job under
+    ``trial_workers=auto`` runs its trials in this (``run.py``); a process runs one job at a
+    time, under any launcher."""
+    global _slots
+    previous = _slots
+    _slots = None if n is None else threading.BoundedSemaphore(n)
+    try:
+        yield
+    finally:
+        _slots = previous
+
+
+def request_slots() -> threading.BoundedSemaphore | None:
+    """The slots of the :func:`in_flight_at_most` block running, if any."""
+    return _slots
+
+
+def completion_within(
+    litellm: ModuleType,
+    kwargs: dict[str, Any],
+    seconds: float,
+    ended: Callable[[], None] | None = None,
+) -> Any:
     """``litellm.completion`` that returns within ``seconds`` in all (its own ``timeout`` bounds
     each wait for a byte, not the whole reply): a slower reply raises :class:`RequestDeadline`
-    and its request is left to end on its own."""
-    future = REQUESTS.submit(litellm.completion, kwargs)
+    and its request is left to end on its own. ``ended`` runs when the request ends, whenever
+    that is (the slot it held is given back)."""
+    try:
+        future = REQUESTS.submit(litellm.completion, kwargs)
+    except BaseException:
+        if ended is not None:
+            ended()
+        raise
+    if ended is not None:
+        future.add_done_callback(lambda _: ended())
     try:
         return future.result(timeout=max(0.0, seconds))
     except FutureTimeout:
