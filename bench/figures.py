@@ -16,7 +16,8 @@ Rows (``--rows``, all by default; the paper-scale ones take minutes each):
   (bench/startup.py)
 - ``motion``: bench/motion.py's median per action
 - ``readme_defaults``: the README's first command (``planner=cl_short,cl_half`` over every
-  task, the defaults: ``trial_workers=auto``, Hydra's basic launcher) against the 2 s server,
+  task, with the defaults of the code timed: neither ``trial_workers`` nor the launcher set)
+  against the 2 s server,
   over the same sweep with the tuned settings (``trial_workers=50 hydra/launcher=joblib``): at
   most 1.3x. Its baseline is what the old defaults (one trial, one job at a time) would wait
   at least: every query's 2 s in turn.
@@ -120,7 +121,7 @@ def readme_defaults(tmp: Path, trials: int, code: Path | None) -> dict[str, floa
     """The README's first command with the defaults, then with the tuned settings, both
     against the 2 s server (bench/paper.py with the README's two planners)."""
     runs = {}
-    for name, workers, launcher in (("readme", "auto", "basic"), ("tuned", "50", "joblib")):
+    for name, workers, launcher in (("readme", "default", "default"), ("tuned", "50", "joblib")):
         extra = ("--planners=cl_short,cl_half", f"--workers={workers}", f"--launcher={launcher}")
         runs[name] = _paper(tmp / name, trials, 2.0, code, extra)
     return {

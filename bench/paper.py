@@ -36,8 +36,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=50)
     parser.add_argument("--delay", type=float, default=2.0)
-    parser.add_argument("--workers", default="50", help="trial_workers (a number, or auto)")
-    parser.add_argument("--launcher", default="joblib", help="hydra/launcher (basic: one process)")
+    parser.add_argument(
+        "--workers", default="50", help="trial_workers (a number, auto, or default: not set)"
+    )
+    parser.add_argument(
+        "--launcher", default="joblib", help="hydra/launcher (basic: one process; default: not set)"
+    )
     parser.add_argument("--planners", default=PLANNERS, help="the sweep's planners")
     parser.add_argument("--answers", type=Path, help="an answers file made before (else made)")
     parser.add_argument("--keep", type=Path, help="run in this directory and keep it")
@@ -71,8 +75,8 @@ def main() -> None:
             "model.name=openai/x",
             f"model.api_base={server.url}/v1",
             f"trials={args.trials}",
-            f"trial_workers={args.workers}",
-            f"hydra/launcher={args.launcher}",
+            *([] if args.workers == "default" else [f"trial_workers={args.workers}"]),
+            *([] if args.launcher == "default" else [f"hydra/launcher={args.launcher}"]),
             f"cache.dir={work / 'cache'}",
             f"hydra.sweep.dir={work / 'multirun'}",
             *args.overrides,
