@@ -231,9 +231,10 @@ def job_wall(
     worst: bool = False,
 ) -> float:
     """A job's duration: its start, then ``trials`` trials on ``trial_workers`` threads (their
-    requests at most ``auto_in_flight`` at once), each waiting for the ``sent`` requests it sends (the recorded latency of the endpoint, else
-    :data:`LATENCY_ASSUMED_S`; none for a model that sends none) and computing for each of
-    its ``trial_queries`` queries in one of the process's compute slots."""
+    requests at most ``auto_in_flight`` at once), each waiting for the ``sent`` requests it
+    sends (the recorded latency of the endpoint, else :data:`LATENCY_ASSUMED_S`; none for a
+    model that sends none) and computing for each of its ``trial_queries`` queries in one of
+    the process's compute slots."""
     if trials == 0:
         return 0.0
     latency = latency_s(cfg, history, worst)

@@ -7,9 +7,10 @@ at once peaks near 3 GB). ``hydra/launcher=basic`` runs the jobs one after anoth
 process; ``hydra.launcher.n_jobs=N`` sets the count.
 
 Under ``trial_workers=auto`` the jobs that run side by side on this machine share
-``model.max_concurrency``: each job has ``max_concurrency // lanes`` trials in flight (at
-least one), so the requests this machine sends one endpoint at once stay within the limit
-whatever the launcher. Launchers that place jobs on other machines (SLURM, Ray) leave each job
+``model.max_concurrency``: each job keeps ``min(trials, max_concurrency)`` trial threads, and
+at most ``max_concurrency // lanes`` of its requests are in flight (at least one;
+``config.auto_in_flight``), so the requests this machine sends one endpoint at once stay
+within the limit whatever the launcher. Launchers that place jobs on other machines (SLURM, Ray) leave each job
 the whole limit: their jobs' count here says nothing about where they run.
 """
 

@@ -102,7 +102,9 @@ def test_surrogates_nul_and_invalid_utf8_from_a_server_crash_no_job_nor_rerun(tm
     assert len(ol) == len(cl) == 2 and all(r.valid for r in ol + cl)
     for record in ol + cl:
         assert record.queries[0].response == PLAN  # kept exactly as received, both ways
-    assert cl[0].queries[0].reused_from is not None
+    # the first answer is shared: whichever job asked first (the default launcher runs OL and
+    # CL side by side), the other planner's first query reused it
+    assert any(r.queries[0].reused_from is not None for r in (ol[0], cl[0]))
     assert cl[0].queries[1].response == cl[1].queries[1].response == NOT_A_PLAN
     assert all(q.cache_hit for r in (ol[1], cl[1]) for q in r.queries)  # nothing asked
     assert any("unknown object" in a.feedback and "\ud800" in a.feedback for a in ol[0].actions)

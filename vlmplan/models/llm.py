@@ -273,7 +273,7 @@ class LiteLLMModel(ModelBase):
 
     def _take_slot(self, slots: threading.BoundedSemaphore, deadline: float | None) -> float:
         """Wait for a free request slot, no longer than the trial's deadline (then
-        :class:`RequestDeadline`, which ends the retries); the seconds waited."""
+        :class:`RequestDeadline`, as for a reply past it); the seconds waited."""
         begin = time.monotonic()
         wait = None if deadline is None else max(0.0, deadline - begin)
         if not slots.acquire(timeout=wait):
