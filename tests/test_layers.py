@@ -36,9 +36,10 @@ def project_modules() -> dict[str, Path]:
 MODULES = project_modules()
 
 
-def imported_modules(path: Path) -> set[str]:
-    """Every module a file imports, wherever (top level, functions, TYPE_CHECKING blocks)."""
-    package = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])
+def imported_modules(path: Path, root: Path = ROOT) -> set[str]:
+    """Every module a file imports, wherever (top level, functions, TYPE_CHECKING blocks); its
+    package is its folder's, from ``root``."""
+    package = ".".join(path.relative_to(root).with_suffix("").parts[:-1])
     out: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
@@ -66,9 +67,9 @@ def project_module(name: str) -> str | None:
     raise AssertionError(f"{name!r} is imported but is no module of {PACKAGES}")
 
 
-def breaks_of(module: str, path: Path) -> set[tuple[str, str]]:
+def breaks_of(module: str, path: Path, root: Path = ROOT) -> set[tuple[str, str]]:
     """(module, imported module) for each import of ``path`` that its layer may not make."""
-    found = {other for name in imported_modules(path) if (other := project_module(name))}
+    found = {other for name in imported_modules(path, root) if (other := project_module(name))}
     return {(module, other) for other in found if not layers.may_import(module, other)}
 
 
@@ -158,20 +159,20 @@ def test_every_known_break_is_still_there():
     assert [b for b in KNOWN_BREAKS if b not in present] == []
 
 
-def test_the_rules_see_relative_lazy_and_type_checking_imports():
-    """The checker itself: it must not miss an import because of how it is written."""
-    probe = ROOT / "vlmplan" / "models" / "_layer_probe.py"
+def test_the_rules_see_relative_lazy_and_type_checking_imports(tmp_path):
+    """The checker itself: it must not miss an import because of how it is written. (The probe
+    is read as ``vlmplan.models._layer_probe`` from a folder of the test's own: the source tree,
+    which other test processes import and digest at the same time, never holds it.)"""
+    probe = tmp_path / "vlmplan" / "models" / "_layer_probe.py"
+    probe.parent.mkdir(parents=True)
     probe.write_text(
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n    from vlmplan.motion.executor import MotionExecutor\n"
         "def f():\n    from ..planning import loop\n    from .. import run\n",
         encoding="utf-8",
     )
-    try:
-        found = imported_modules(probe)
-        breaks = breaks_of("vlmplan.models._layer_probe", probe)
-    finally:
-        probe.unlink()
+    found = imported_modules(probe, tmp_path)
+    breaks = breaks_of("vlmplan.models._layer_probe", probe, tmp_path)
     assert {"vlmplan.motion.executor", "vlmplan.planning.loop", "vlmplan.run"} <= found
     assert {other for _, other in breaks} == {
         "vlmplan.motion.executor",

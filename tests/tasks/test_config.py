@@ -36,21 +36,31 @@ def test_registered_tasks_match_config_group():
     assert len(task_ids()) >= 4
 
 
-def _task_ids_with(path: Path, source: str) -> str:
-    """The task ids a fresh process finds while ``path`` holds ``source``."""
+def _task_ids_with(tmp_path: Path, name: str, source: str) -> str:
+    """The task ids a fresh process finds when the package's ``name`` (a path inside
+    ``vlmplan/``) holds ``source``: in a copy of the package, first on the path, so the source
+    tree that other test processes import at the same time never holds the probe."""
+    import os
+    import shutil
     import subprocess
     import sys
 
-    path.write_text(source, encoding="utf-8")
-    try:
-        return subprocess.run(
-            [sys.executable, "-c", "from vlmplan.tasks import task_ids; print(task_ids())"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    finally:
-        path.unlink()
+    import vlmplan
+
+    copy = tmp_path / "vlmplan"
+    shutil.copytree(
+        Path(vlmplan.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__")
+    )
+    (copy / name).write_text(source, encoding="utf-8")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    return subprocess.run(
+        [sys.executable, "-c", "import vlmplan.tasks as t; print(t.__file__, t.task_ids())"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tmp_path,
+        env=env,
+    ).stdout
 
 
 PROBE_TASK = (
@@ -61,23 +71,19 @@ PROBE_TASK = (
 )
 
 
-def test_a_new_task_module_is_found_without_listing_it():
+def test_a_new_task_module_is_found_without_listing_it(tmp_path):
     """A task is its module in the catalog folder (plus its config): nothing lists the task
     modules by hand."""
-    import vlmplan.tasks.catalog
-
-    found = _task_ids_with(
-        Path(vlmplan.tasks.catalog.__file__).with_name("zz_probe.py"), PROBE_TASK
-    )
+    found = _task_ids_with(tmp_path, "tasks/catalog/zz_probe.py", PROBE_TASK)
+    assert found.startswith(str(tmp_path))  # the copy's package, not the source tree's
     assert "zz_probe_task" in found and "cube_easy" in found
 
 
-def test_a_module_beside_the_catalog_is_not_a_task():
+def test_a_module_beside_the_catalog_is_not_a_task(tmp_path):
     """The tasks' shared modules are not tasks, whatever their name: only the catalog folder is
     searched, so a new shared module needs no entry in a deny-list."""
-    import vlmplan.tasks
-
-    found = _task_ids_with(Path(vlmplan.tasks.__file__).with_name("zz_shared.py"), PROBE_TASK)
+    found = _task_ids_with(tmp_path, "tasks/zz_shared.py", PROBE_TASK)
+    assert found.startswith(str(tmp_path))
     assert "zz_probe_task" not in found and "cube_easy" in found
 
 
