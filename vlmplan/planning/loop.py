@@ -95,10 +95,12 @@ class TrialRunner:
 
     def close(self) -> None:
         """Nothing of the runner's own is left open (the shared renderer closes at exit), and
-        its asker no longer holds it (``draw`` is this runner's method): the runner, its scene
-        and their copy of the task's model (about 60 MB) go when the job lets go of them, not
-        at some later collection of reference cycles."""
+        its asker no longer holds it (``draw`` is this runner's method): the runner and its
+        scene go when the job lets go of them, not at some later collection of reference
+        cycles. The scene's copy of the task's model (about 60 MB) goes to the next scene of
+        the task (:class:`~vlmplan.tasks.scene.ModelCopies`)."""
         self.asker.draw = _closed
+        self.scene.close()
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self, index: int) -> tuple[TrialRecord, dict[str, bytes]]:

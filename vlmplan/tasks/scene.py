@@ -307,6 +307,64 @@ def as_slice(idx: np.ndarray) -> slice | np.ndarray:
     )
 
 
+# The model fields a scene's collision checks switch (vlmplan.motion.collision) and set back;
+# a copy taken from the pool gets them from the compiled model again, whatever its last user did.
+SWITCHED_FIELDS = (
+    "geom_contype",
+    "geom_conaffinity",
+    "geom_margin",
+    "body_contype",
+    "body_conaffinity",
+    "body_margin",
+)
+
+
+class ModelCopies:
+    """Copies of a task's compiled model that no scene uses, for the next scene of the task.
+
+    A scene needs a copy of its own (collision checks switch contact bits on it, so scenes in
+    parallel threads must not share one). Making one is a fresh 60 MB allocation, 80 ms on two
+    cores; a sweep's process runs its jobs of one task one after another with a scene per
+    trial thread, so a closed scene's copy is kept for the next. Only the copies of the task
+    last asked for are kept: asking for another task's lets them go, so a process holds no
+    more copies than it had scenes at once."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._source: mujoco.MjModel | None = None
+        self._free: list[mujoco.MjModel] = []
+        self.made = 0  # copies made (not taken from the pool), for tests and logs
+
+    def take(self, task: TaskSpec) -> mujoco.MjModel:
+        """A copy of ``task``'s compiled model that is the scene's alone, equal to it."""
+        source = compiled_model(task)
+        with self._lock:
+            if self._source is not source:
+                self._source, self._free = source, []
+            model = self._free.pop() if self._free else None
+            if model is None:
+                self.made += 1
+        if model is None:
+            return copy.deepcopy(source)
+        for name in SWITCHED_FIELDS:
+            getattr(model, name)[:] = getattr(source, name)
+        return model
+
+    def give(self, task: TaskSpec, model: mujoco.MjModel) -> None:
+        """``model``, taken for ``task`` and used by no scene any more, back to the pool (kept
+        only while ``task``'s are the ones asked for)."""
+        with self._lock:
+            if self._source is compiled_model(task):
+                self._free.append(model)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._source, self._free = None, []
+
+
+MODEL_COPIES = ModelCopies()
+
+
 class Scene:
     """A task's live MuJoCo state: object poses, the arm, and who holds what."""
 
@@ -314,9 +372,8 @@ class Scene:
         import mujoco
 
         self.task = task
-        # A scene's own copy of the compiled model: collision checks switch contact bits on it,
-        # so scenes in parallel threads must not share one.
-        self.model = copy.deepcopy(compiled_model(task))
+        # A scene's own copy of the compiled model (see ModelCopies), given back by close().
+        self.model = MODEL_COPIES.take(task)
         self.data = mujoco.MjData(self.model)
         self.held: str | None = None
         m = self.model
@@ -334,6 +391,14 @@ class Scene:
             for o in task.objects
         }
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
+
+    def close(self) -> None:
+        """Give the scene's model copy back for the next scene of the task: the scene is not
+        used after this (its model and data are gone)."""
+        model = self.__dict__.pop("model", None)
+        self.__dict__.pop("data", None)
+        if model is not None:
+            MODEL_COPIES.give(self.task, model)
 
     # -- state -------------------------------------------------------------------------------
     def reset(self, object_poses: dict[str, tuple[float, float, float, float]]) -> None:
