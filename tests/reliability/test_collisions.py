@@ -2,8 +2,10 @@
 and sweep folders are each process's own; a folder both are given is used by one, the other
 writing into a fresh folder inside it; each trial run uploads exactly the files its job wrote.
 
-The processes wait on a barrier after their imports, and it opens just after a second begins, so
-both resolve ``${now:%H-%M-%S}`` in the same second (as two jobs started together by a script).
+The processes wait on a barrier after their imports, then run together. Both read one fixed
+clock through Hydra's ``${now:...}`` (its ``datetime``, replaced before the run), so they
+resolve the same second, as two jobs started together by a script do. (With the real clock, the
+second could turn between the two on a loaded machine.)
 """
 
 from __future__ import annotations
@@ -23,7 +25,12 @@ from tests.test_tracking import by_kind, runs
 # Imports first, then the barrier (a file appearing), then ``python -m vlmplan``.
 BARRIER = """
 import os, runpy, sys, time
-import hydra, vlmplan.config, vlmplan.run
+import datetime, hydra, hydra.core.utils, vlmplan.config, vlmplan.run
+class Clock(datetime.datetime):  # the same second in both processes
+    @classmethod
+    def now(cls, tz=None):
+        return cls(2026, 12, 21, 12, 0, 0, tzinfo=tz)
+hydra.core.utils.datetime = Clock
 go, sys.argv = sys.argv[1], ["vlmplan", *sys.argv[2:]]
 open(f"{go}.ready.{os.getpid()}", "w").close()
 while not os.path.exists(go):
@@ -58,7 +65,6 @@ def released_together(work: Path, jobs: list[list[str]]) -> list[subprocess.Comp
     while len(list(work.glob("go.ready.*"))) < len(procs):  # every one past its imports
         assert time.monotonic() < deadline, "the jobs did not get past their imports"
         time.sleep(0.05)
-    time.sleep(1.05 - time.time() % 1)  # just after a second begins
     go.touch()
     done = []
     for proc in procs:
@@ -105,8 +111,8 @@ def test_two_jobs_released_together_into_the_default_folders_keep_their_own(tmp_
     a, b = folders.values()
     assert a.parent != b.parent and a.parent.parent == b.parent.parent  # one per process
     assert re.fullmatch(r"\d\d-\d\d-\d\d_\d+", a.parent.name)  # the time, then the process id
-    # released together: the same second, which alone named the folder before
-    assert a.parent.name.split("_")[0] == b.parent.name.split("_")[0], (a, b)
+    # the same second (the fixed clock), which alone named the folder before
+    assert a.parent.name.split("_")[0] == b.parent.name.split("_")[0] == "12-00-00", (a, b)
     check_uploads(tmp_path, folders)
 
 
