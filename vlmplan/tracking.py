@@ -18,6 +18,7 @@ import os
 import shutil
 import socket
 import tempfile
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -201,6 +202,7 @@ class Tracker:
         self.run_name = scenario.label
         self.scenario_run_id: str | None = None
         self._writer: Writer | None = None
+        self._writer_lock = threading.Lock()  # one writer, whichever trial thread logs first
         self._recorded: dict[int, Any] | None = None  # recorded_trials, until a trial is logged
 
     def _open_experiment(self, name: str) -> tuple[Any, str]:
@@ -340,11 +342,15 @@ class Tracker:
         """Record a finished trial as a nested trial run: tags, params, metrics and ``files``
         (the ``trial.json`` and images the job wrote; no other file of their folder) as its
         artifacts. The writing happens on the job's writer thread; :meth:`flush` waits for
-        it."""
-        if self._writer is None:
-            self._writer = Writer(self._write_trial)
-        self._recorded = None
-        self._writer.submit(record, tuple(files))
+        it. Trial threads that finish together share one writer: with two, a trial handed to
+        the one :meth:`flush` does not wait for could still be unwritten when the scenario's
+        outcomes are searched (its older record then counted)."""
+        with self._writer_lock:
+            if self._writer is None:
+                self._writer = Writer(self._write_trial)
+            writer = self._writer
+            self._recorded = None
+        writer.submit(record, tuple(files))
 
     def flush(self) -> None:
         """Every trial handed to :meth:`log_trial` is in the store (or its failure raised)."""

@@ -333,7 +333,7 @@ class ModelCopies:
         self._lock = threading.Lock()
         self._source: mujoco.MjModel | None = None
         self._free: list[mujoco.MjModel] = []
-        self.made = 0  # copies made (not taken from the pool), for tests and logs
+        self.made = 0  # copies made (not taken from the pool), for the tests
 
     def take(self, task: TaskSpec) -> mujoco.MjModel:
         """A copy of ``task``'s compiled model that is the scene's alone, equal to it."""
