@@ -161,6 +161,42 @@ def test_looks_change_no_mass_inertia_or_contact(task_id):
     assert LOOK_VERSION
 
 
+@pytest.mark.parametrize("task_id", task_ids())
+def test_the_physics_is_bit_identical_with_and_without_the_looks(task_id, monkeypatch):
+    """The task compiled with every object left its flat primitive (``dress`` a no-op) has the
+    same bodies, inertias, initial state and collision geoms, bit for bit: the looks change
+    only what is drawn."""
+    import vlmplan.tasks.mjcf as mjcf
+    from vlmplan.tasks.scene import assemble_xml
+
+    task = get_task(task_id)
+    dressed = compiled_model(task)
+    monkeypatch.setattr(mjcf, "dress", lambda model, spec: None)
+    plain = mujoco.MjModel.from_xml_string(assemble_xml(task))
+    for field in ("body_mass", "body_inertia", "body_ipos", "body_iquat", "qpos0", "body_pos"):
+        assert np.array_equal(getattr(dressed, field), getattr(plain, field)), field
+    assert dressed.ngeom == plain.ngeom
+    solid = (plain.geom_contype != 0) | (plain.geom_conaffinity != 0)
+    assert np.array_equal(solid, (dressed.geom_contype != 0) | (dressed.geom_conaffinity != 0))
+    for field in (
+        "geom_type",
+        "geom_size",
+        "geom_pos",
+        "geom_quat",
+        "geom_friction",
+        "geom_solref",
+        "geom_solimp",
+        "geom_margin",
+        "geom_gap",
+        "geom_bodyid",
+    ):
+        assert np.array_equal(getattr(dressed, field)[solid], getattr(plain, field)[solid]), field
+    looks = [spec for spec in task.objects if has_look(spec)]
+    visual = [dressed.geom(f"{spec.name}_body_vis").id for spec in looks]
+    assert all(dressed.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH for g in visual)
+    assert all(plain.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH for g in visual)
+
+
 def _volume(shape: str, size: np.ndarray) -> float:
     if shape == "box":
         return float(8 * np.prod(size))
