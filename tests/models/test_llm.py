@@ -71,6 +71,31 @@ def test_provider_presets_send_both_images_at_temperature_zero(preset, key, path
         assert body["temperature"] == 0
 
 
+def test_the_gemini_preset_can_leave_thinking_to_the_provider(monkeypatch):
+    """``model.thinking_budget=null`` sends no thinking setting (the service's own default,
+    dynamic for Gemini 2.5 Flash), and is another model: its label and key say so."""
+    from vlmplan.scenario import scenario_of
+
+    monkeypatch.setenv("GEMINI_API_KEY", "sk-test-not-real")
+    bodies = {}
+    for budget in ("4096", "null"):
+        cfg = compose_config(
+            ["model=gemini-2.5-flash", "model.num_retries=0", f"model.thinking_budget={budget}"]
+        )
+        with FakeServer(lambda body, n: (503, {"error": {"message": "intercepted"}})) as server:
+            cfg.model.api_base = server.url + "/v1"
+            model = build_model(cfg.model, cache_dir=None)
+            model.check_ready()
+            with pytest.raises(ModelServiceError):
+                model.complete(Query(messages("plan please", None), None))
+            scenario = scenario_of(cfg)
+            bodies[budget] = (server.requests[0]["body"], scenario.model_label, scenario.key)
+    assert bodies["4096"][0]["generationConfig"]["thinkingConfig"]["thinkingBudget"] == 4096
+    assert "thinkingConfig" not in bodies["null"][0]["generationConfig"]
+    assert bodies["null"][1] != bodies["4096"][1]
+    assert bodies["null"][2] != bodies["4096"][2]
+
+
 def test_missing_key_is_an_error_naming_the_variable(monkeypatch):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     cfg = compose_config(["model=gpt-4.1-mini"])
