@@ -78,6 +78,21 @@ def test_bench_motion_prints_one_json_line(tmp_path):
     assert result["actions"] >= 50 and result["succeeded"] == result["actions"]
 
 
+# bench/motion.py's outcomes as the motion stack has given them since the study's motion was
+# fixed: the looks (#26), the composed executor (#27) and every speed-up (#30) leave them alone.
+MOTION_ACTIONS = 116
+MOTION_ROBOT_S = 452.73311956212285
+
+
+def test_bench_motion_outcomes_are_unchanged(tmp_path):
+    """Every action of the benchmark's conditions succeeds and the robot's executed time is the
+    pinned one. The benchmark checks it bit for bit; here a relative 1e-9 leaves room for
+    another BLAS's rounding while one action planned otherwise moves it by far more."""
+    result = _bench("motion.py", "--json", cwd=tmp_path)
+    assert (result["actions"], result["succeeded"]) == (MOTION_ACTIONS, MOTION_ACTIONS)
+    assert result["robot_s"] == pytest.approx(MOTION_ROBOT_S, rel=1e-9, abs=0)
+
+
 @pytest.mark.slow
 def test_bench_figures_print_each_row_against_its_baseline(tmp_path):
     rows = ("--rows", "tracking_1trial,first_request", "--rounds", "1", "--json")
