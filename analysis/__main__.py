@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
 from analysis import summary as summary_mod
-from analysis.summary import SummaryError
+from analysis.summary import StoreReadError, SummaryError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -22,6 +23,12 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         metavar="MODULE",
         help="plug-in modules to import first (their metrics join the summary and the report)",
+    )
+    common.add_argument(
+        "--wait-s",
+        type=_seconds,
+        default=120.0,
+        help="the longest any wait on the MLflow store may take, retries included (default 120)",
     )
 
     s = commands.add_parser(
@@ -65,6 +72,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _seconds(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number of seconds")
+    return value
+
+
 def _power_parser(commands: Any, common: argparse.ArgumentParser) -> None:
     p = commands.add_parser(
         "power", parents=[common], help="trials needed per comparison, from a pilot summary"
@@ -83,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from vlmplan import plugins
+    from vlmplan.store import set_reader_wait
 
+    set_reader_wait(args.wait_s)
     try:
         plugins.load(args.plugins)
         if args.command == "summary":
@@ -134,6 +150,17 @@ def main(argv: list[str] | None = None) -> int:
     except (SummaryError, plugins.PluginError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except StoreReadError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 4
+    except Exception as err:  # a store read outside from_mlflow (the report's figures, guide)
+        from vlmplan.store import from_store, resolve_uri, store_failure
+
+        if not from_store(err):
+            raise
+        uri = resolve_uri(explicit=getattr(args, "tracking_uri", None))
+        print(f"error: {store_failure(uri, err)}", file=sys.stderr)
+        return 4
     return 0
 
 

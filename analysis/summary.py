@@ -7,9 +7,10 @@ correction counts, and every function downstream accepts that.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,27 @@ class SummaryError(ValueError):
     """A summary that cannot be analysed, with what is wrong in it."""
 
 
+class StoreReadError(RuntimeError):
+    """The store failed or did not answer while it was read: its URI and the error, with every
+    password hidden (MLflow's own messages name the URI as given, credentials and all)."""
+
+
+@contextlib.contextmanager
+def reading(uri: str) -> Iterator[None]:
+    """Turn what a failing store raises into :class:`StoreReadError` (no chained traceback
+    that would show the password)."""
+    from vlmplan.store import from_store, store_failure
+
+    try:
+        yield
+    except StoreReadError:
+        raise
+    except Exception as err:
+        if not from_store(err):
+            raise
+        raise StoreReadError(store_failure(uri, err)) from None
+
+
 def default_tracking_uri() -> str:
     """As the pipeline writes: ``MLFLOW_TRACKING_URI``, else ``mlflow.db`` in this directory."""
     from vlmplan.store import resolve_uri
@@ -104,7 +126,8 @@ def open_store(tracking_uri: str | None, experiment: str) -> tuple[str, Any, str
         raise SummaryError(
             f"no MLflow store at {redact(uri)} (run a sweep, or pass --tracking-uri)"
         )
-    client, experiment_id = open_experiment(uri, experiment)
+    with reading(uri):
+        client, experiment_id = open_experiment(uri, experiment)
     if experiment_id is None:
         raise SummaryError(f"no experiment {experiment!r} in {redact(uri)}")
     return uri, client, experiment_id
@@ -117,7 +140,8 @@ def from_mlflow(tracking_uri: str | None = None, experiment: str = "vlmplan") ->
     from vlmplan.store import finished_trial_runs, latest_by_trial
 
     uri, client, experiment_id = open_store(tracking_uri, experiment)
-    by_scenario = finished_trial_runs(client, experiment_id)
+    with reading(uri):
+        by_scenario = finished_trial_runs(client, experiment_id)
     latest = {key: latest_by_trial(trial_runs) for key, trial_runs in by_scenario.items()}
     open_loop = _open_loop_answers(latest)
     rows = [_row(key, runs, latest[key], open_loop) for key, runs in by_scenario.items()]

@@ -143,7 +143,7 @@ def _run_scenario(
     job = Job.of(cfg, out_dir, model or prepare_model(cfg), on_trial)
     if not cfg.tracking.enabled:
         return _run_trials(job, None)
-    from vlmplan.store import resolve_uri
+    from vlmplan.store import from_store, resolve_uri
     from vlmplan.tracking import Tracker, TrackingError
 
     uri = resolve_uri(cfg.tracking.uri)
@@ -154,7 +154,7 @@ def _run_scenario(
     except TrackingError:
         raise
     except Exception as err:
-        if _from_store(err):
+        if from_store(err):
             raise TrackingError(
                 f"the MLflow store at {redact(uri)} failed or did not answer within "
                 f"tracking.wait_s={cfg.tracking.wait_s:g} s: {type(err).__name__}: "
@@ -417,20 +417,6 @@ def _check_code_versions(tracker: Tracker, name: str, strict: bool) -> None:
         ", ".join(others),
         mine,
     )
-
-
-def _from_store(err: BaseException) -> bool:
-    """Whether an error came out of MLflow or its connection (not a trial: trials catch their
-    own)."""
-    import requests
-    from mlflow.exceptions import MlflowException
-
-    seen: BaseException | None = err
-    for _ in range(8):
-        if isinstance(seen, (MlflowException, requests.exceptions.RequestException)):
-            return True
-        seen = seen.__cause__ or seen.__context__ if seen is not None else None
-    return False
 
 
 class _progress:

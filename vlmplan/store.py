@@ -78,6 +78,30 @@ class TrackingError(RuntimeError):
     naming the store; the trial records already written stay on disk."""
 
 
+def from_store(err: BaseException) -> bool:
+    """Whether an error came out of MLflow or its connection (a trial's own errors are caught
+    in the trial)."""
+    import requests
+    from mlflow.exceptions import MlflowException
+
+    seen: BaseException | None = err
+    for _ in range(8):
+        if isinstance(seen, (TrackingError, MlflowException, requests.exceptions.RequestException)):
+            return True
+        seen = seen.__cause__ or seen.__context__ if seen is not None else None
+    return False
+
+
+def store_failure(uri: str, err: BaseException) -> str:
+    """What to say of a store that failed: its URI and the error, passwords hidden."""
+    if isinstance(err, TrackingError):  # says so itself, naming the store
+        return redact(str(err))
+    return (
+        f"the MLflow store at {redact(uri)} failed or did not answer: "
+        f"{type(err).__name__}: {redact(str(err))[:300]}"
+    )
+
+
 def check_store(uri: str, timeout_s: float = 5.0, wait_s: float = WAIT_S) -> None:
     """Before the first trial: a tracking server must answer within seconds, else
     :class:`TrackingError` naming it (a SQLite file is checked by opening it). Sets the wait
@@ -133,12 +157,23 @@ def search_all_runs(client: Any, experiment_id: str, filter_string: str) -> list
             return runs
 
 
+_reader_wait_s = [WAIT_S]
+
+
+def set_reader_wait(wait_s: float) -> None:
+    """The wait budget of the readers (:func:`open_experiment`) of this process: the analysis
+    commands' ``--wait-s``."""
+    _reader_wait_s[0] = wait_s
+
+
 def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
     """A client of the store and the experiment's id (None if there is none), for readers;
-    their waits on the store have the default budget (:func:`configure_waits`)."""
+    their waits on the store have the readers' budget (:func:`set_reader_wait`, else
+    ``tracking.wait_s``'s default), and a server must answer its health check first
+    (:func:`check_store`)."""
     from mlflow.tracking import MlflowClient
 
-    configure_waits(uri)
+    check_store(uri, wait_s=_reader_wait_s[0])  # a server that does not answer: in seconds
     with store_init_lock(uri):  # never read a store that another process is creating
         client = MlflowClient(tracking_uri=uri)
         experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))

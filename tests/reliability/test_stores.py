@@ -270,6 +270,46 @@ def test_a_tracking_uri_with_credentials_is_accepted_and_the_password_shown_nowh
             assert password not in path.read_text(errors="replace"), path
 
 
+def _analysis(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    return subprocess.run(
+        [sys.executable, "-m", "analysis", *args], cwd=tmp_path, capture_output=True,
+        text=True, timeout=120, env=env,
+    )  # fmt: skip
+
+
+def test_the_analysis_says_a_store_failed_in_its_budget_without_the_password(tmp_path):
+    """The readers wait as the job does: a server that does not answer, or fails every call
+    after its health check, is exit 4 naming the store with its password hidden, within
+    ``--wait-s`` (MLflow's own message, and its traceback, spell the URI as given)."""
+    password = "pw-Zq81xLmN"
+    with _Store(hang_s=0) as gone:
+        port = gone.port  # a port nothing listens on once the server is closed
+    dead = f"http://alice:{password}@127.0.0.1:{port}"
+    run = _analysis(tmp_path, "summary", "--tracking-uri", dead, "--out", "s.csv")
+    assert run.returncode == 4, run.stderr[-3000:]
+    assert "does not answer" in run.stderr and f"alice:***@127.0.0.1:{port}" in run.stderr
+    with _Store(hang_s=0, password=password) as store:  # /health answers, the rest is 503
+        uri = f"http://alice:{password}@127.0.0.1:{store.port}"
+        start = time.monotonic()
+        runs = [
+            _analysis(
+                tmp_path, "summary", "--tracking-uri", uri, "--out", "s.csv", "--wait-s", "4"
+            ),
+            _analysis(tmp_path, "guide", "--tracking-uri", uri, "--wait-s", "4"),
+        ]
+        took = time.monotonic() - start
+    assert any(path.startswith("/api") for path, _ in store.seen_auth)
+    assert took < 60, took
+    for failed in [run, *runs]:
+        assert failed.returncode == 4, failed.stderr[-3000:]
+        assert failed.stderr.startswith("error: the MLflow ")  # store, or tracking server
+        assert "at http://alice:***@127.0.0.1:" in failed.stderr
+        assert password not in failed.stderr + failed.stdout
+        assert "Traceback" not in failed.stderr
+    assert not (tmp_path / "s.csv").exists()
+
+
 def test_redaction_hides_every_password_in_text(monkeypatch):
     for name in ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD", "MLFLOW_TRACKING_URI"):
         monkeypatch.delenv(name, raising=False)  # take_credentials sets them: undone after
