@@ -140,13 +140,51 @@ def scenario_lock(
 ) -> contextlib.AbstractContextManager[None]:
     """One process at a time runs a scenario of a store (on this machine): a second sweep of it
     waits, saying which process holds it, then finds the trials done. The file goes when the
-    scenario's job ends, so none is left per scenario."""
+    scenario's job ends, and the files of holders that were killed go with the next scenario
+    lock taken (:func:`prune_left_locks`), so none is left per scenario."""
+    path = lock_path(uri, experiment, key)
+    prune_left_locks(path.parent, keep=path)
     return file_lock(
-        lock_path(uri, experiment, key),
+        path,
         note=f"process {os.getpid()} on {socket.gethostname()}",
         waiting=f"{label}: %s is running this scenario; waiting for it to finish",
         remove=True,
     )
+
+
+PRUNE_AT_MOST = 256  # lock files looked at per scenario lock: a bounded cost per job
+
+
+def prune_left_locks(folder: Path, keep: Path | None = None) -> int:
+    """Delete the scenario lock files in ``folder`` that no process holds (their holder was
+    killed before it could remove its own): each is locked first, without waiting, so it is
+    deleted by the process holding it, as every lock file is; a held one, or another user's
+    in a sticky folder, stays. How many went."""
+    import re
+
+    pruned = 0
+    try:
+        names = [n for n in os.listdir(folder) if re.fullmatch(r"[0-9a-f]{24}\.lock", n)]
+    except OSError:
+        return 0
+    for name in names[:PRUNE_AT_MOST]:
+        path = folder / name
+        if keep is not None and path == keep:
+            continue
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue  # gone already
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                path.unlink()
+                pruned += 1
+        except OSError:
+            pass  # held (BlockingIOError), removed meanwhile, or not ours to delete
+        finally:
+            os.close(fd)  # releases the lock
+    return pruned
 
 
 @contextlib.contextmanager

@@ -169,6 +169,48 @@ def test_a_waiter_on_a_lock_whose_file_its_holder_removed_takes_the_new_file(tmp
     assert not path.exists()
 
 
+_HOLD = """
+import sys, time
+from vlmplan import locks
+with locks.scenario_lock("http://localhost:5000", "e", sys.argv[1], "held"):
+    print("held", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_the_lock_file_of_a_killed_holder_goes_with_the_next_lock_taken(tmp_path, monkeypatch):
+    """A holder killed (SIGKILL) cannot remove its file; the next scenario lock of any
+    scenario deletes it, having locked it first, and leaves a live holder's file alone."""
+    monkeypatch.setenv("VLMPLAN_LOCK_DIR", str(tmp_path / "locks"))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    holders = {
+        key: subprocess.Popen(
+            [sys.executable, "-c", _HOLD, key], stdout=subprocess.PIPE, text=True, env=env
+        )
+        for key in ("killed", "alive")
+    }
+    try:
+        for holder in holders.values():
+            assert holder.stdout.readline().strip() == "held"
+        holders["killed"].kill()
+        holders["killed"].wait(10)
+        left = locks.lock_path("http://localhost:5000", "e", "killed")
+        alive = locks.lock_path("http://localhost:5000", "e", "alive")
+        assert left.exists() and alive.exists()
+        with locks.scenario_lock("http://localhost:5000", "e", "next", "next"):
+            assert not left.exists()
+            assert alive.exists() and "process" in alive.read_text()
+        assert sorted(p.name for p in (tmp_path / "locks").iterdir()) == [alive.name]
+        assert holders["alive"].poll() is None  # still holding it, undisturbed
+    finally:
+        for holder in holders.values():
+            holder.kill()
+            holder.wait(10)
+    with locks.scenario_lock("http://localhost:5000", "e", "last", "last"):
+        pass
+    assert list((tmp_path / "locks").iterdir()) == []  # none left per scenario
+
+
 # -- 6. a server that answers /health and hangs on the rest; 7. credentials ---------------------
 class _Store:
     """/health answers (given the right basic credentials, where ``password`` is set); every
