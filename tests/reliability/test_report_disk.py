@@ -29,7 +29,20 @@ def old_report(tmp_path) -> Path:
     out.mkdir()
     shutil.copy(DATA, out / "summary.csv")
     assert main(["report", "--summary", str(out / "summary.csv"), "--out", str(out)]) == 0
+    assert (out / "summary.csv").read_bytes() == DATA.read_bytes()  # not the report's to remove
     return out
+
+
+def test_a_report_written_over_another_keeps_what_it_did_not_write(old_report, tmp_path):
+    """The new report replaces the old one's files and leaves the rest: ``make report``'s
+    summary.csv, a file of the user's, no temporary folder."""
+    (old_report / "notes.txt").write_text("mine")
+    before = snapshot(old_report)
+    assert main(["report", "--summary", str(new_summary(tmp_path)), "--out", str(old_report)]) == 0
+    after = snapshot(old_report)
+    assert after["summary.csv"] == DATA.read_bytes() and after["notes.txt"] == b"mine"
+    assert after["index.html"] != before["index.html"]  # the new report, in place
+    assert not [p for p in old_report.iterdir() if p.name.startswith(".report-")]
 
 
 def new_summary(tmp_path) -> Path:
