@@ -3,9 +3,11 @@
 Hydra's default folders carry the process id (``${vlmplan.pid:}``) and, in a sweep, the model's
 label made safe for a file name (``${vlmplan.model_dir:}``), so two jobs started in the same
 second never share one. A folder the user names (``hydra.run.dir``) stays as given: a job holds
-a lock on it while it runs (:func:`job_folder`), and a second live job that finds it held
-writes into a fresh folder inside it (``job-<pid>-XXXX``), saying so. A job replaces only the
-files it writes, and uploads only those.
+a lock on it while it runs (:func:`job_folder`), and a job that finds it held by another live
+job, or holding the records of another scenario (``.vlmplan-scenario`` names the one that wrote
+there), writes into a fresh folder inside it (``job-<pid>-XXXX``), saying so. A rerun of the
+same scenario writes into the same folder (its trials' files replaced by their newer records,
+whose runs are the ones the store counts); a job uploads only the files it wrote.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 LOCK_NAME = ".vlmplan-job.lock"  # held (flock) by the live job writing into the folder
+SCENARIO_NAME = ".vlmplan-scenario"  # the key of the scenario whose records the folder holds
 NAME_LIMIT = 60  # characters of a label kept in a folder name
 
 
@@ -65,26 +68,40 @@ def register_resolvers() -> None:
 
 
 @contextlib.contextmanager
-def job_folder(out_dir: Path) -> Iterator[Path]:
-    """The folder this job writes into, locked for as long as the job runs: ``out_dir``, or,
-    when another live job holds it, a fresh folder inside it."""
+def job_folder(out_dir: Path, scenario_key: str | None = None) -> Iterator[Path]:
+    """The folder this job writes into, locked for as long as the job runs: ``out_dir``, or a
+    fresh folder inside it when another live job holds it or it holds the records of a
+    scenario other than ``scenario_key``."""
     out_dir = Path(out_dir)
     with contextlib.ExitStack() as held:
         handle = _try_lock(out_dir)
-        if handle is None:
+        other = _scenario_in(out_dir) if handle is not None else None
+        if handle is None or (other is not None and other != scenario_key):
+            if handle is not None:
+                handle.close()
+            why = (
+                f"in use by another job ({_holder(out_dir)})"
+                if handle is None
+                else f"holds the records of another scenario ({other})"
+            )
             fresh = Path(tempfile.mkdtemp(prefix=f"job-{os.getpid()}-", dir=out_dir))
             os.chmod(fresh, 0o755)  # mkdtemp makes it private; records are for reading
-            log.warning(
-                "%s is in use by another job (%s): this job writes into %s",
-                out_dir,
-                _holder(out_dir),
-                fresh,
-            )
+            log.warning("%s %s: this job writes into %s", out_dir, why, fresh)
             handle = _try_lock(fresh)
             assert handle is not None, f"a fresh folder {fresh} is locked"
             out_dir = fresh
         held.enter_context(handle)
+        if scenario_key is not None and _scenario_in(out_dir) is None:
+            (out_dir / SCENARIO_NAME).write_text(scenario_key + "\n", encoding="utf-8")
         yield out_dir
+
+
+def _scenario_in(folder: Path) -> str | None:
+    """The key of the scenario whose records ``folder`` holds, if a job wrote there."""
+    try:
+        return (folder / SCENARIO_NAME).read_text(encoding="utf-8").strip() or None
+    except OSError:
+        return None
 
 
 def _try_lock(folder: Path) -> Any:

@@ -83,7 +83,7 @@ def run_scenario(
     (:func:`vlmplan.jobdir.job_folder`; the result's ``out_dir`` says which)."""
     from vlmplan.jobdir import job_folder
 
-    with job_folder(out_dir) as own_dir:
+    with job_folder(out_dir, scenario_of(cfg).key) as own_dir:
         return _run_scenario(cfg, own_dir, model, on_trial)
 
 
@@ -373,8 +373,9 @@ def _write_trial_files(
     trial_dir: Path, record: TrialRecord, files: dict[str, bytes]
 ) -> tuple[Path, ...]:
     """Write a trial's ``trial.json``, images and page into its folder and return their paths:
-    the files the trial run uploads. A file of an earlier job under another name stays (this job
-    deletes nothing it did not write) and is not uploaded; one under the same name is
+    the files the trial run uploads. The folder is this scenario's
+    (:func:`vlmplan.jobdir.job_folder`): a file an earlier job of it wrote under another name
+    stays and is not uploaded; one under the same name, the same trial's older record, is
     replaced."""
     paths = [trial_dir / "trial.json"]
     record.write(paths[0])

@@ -149,3 +149,26 @@ def test_sweep_job_folders_are_named_by_the_model_label(tmp_path):
     assert names[0] != names[1] and names[0].startswith("0_cube_easy_noisy_oracle-swap_prob=1.0-")
     assert names[2] == "0_cube_easy_oracle_cl_short"
     assert str(os.getpid()) in str(OmegaConf.select(cfg, "hydra.sweep.dir"))
+
+
+def test_a_later_job_of_another_scenario_in_a_given_folder_leaves_its_records(make_cfg, tmp_path,
+                                                                              caplog):  # fmt: skip
+    """One job after another into one folder (``hydra.run.dir``): a job of another scenario
+    writes into a fresh folder inside it and deletes or replaces none of the first's files; a
+    rerun of the first scenario writes where it wrote."""
+    from vlmplan.run import run_scenario
+
+    shared = tmp_path / "shared"
+    first = run_scenario(make_cfg("env=cube_easy", "planner=ol", *ORACLE), shared)
+    assert first.out_dir == shared
+    before = {
+        p: p.read_bytes() for p in shared.rglob("*") if p.is_file() and ".vlmplan" not in p.name
+    }
+    assert any(p.name == "trial.json" for p in before)
+    second = run_scenario(make_cfg("env=cube_easy", "planner=ol", "trials=1", *NOISY), shared)
+    assert second.out_dir.parent == shared and re.fullmatch(r"job-\d+-\w+", second.out_dir.name)
+    assert "holds the records of another scenario" in caplog.text
+    assert {p: p.read_bytes() for p in before} == before  # every file of the first as it was
+    assert (second.out_dir / "trials").is_dir()
+    again = run_scenario(make_cfg("env=cube_easy", "planner=ol", "rerun=true", *ORACLE), shared)
+    assert again.out_dir == shared
