@@ -138,10 +138,17 @@ def test_replay_compares_the_whole_planner_not_its_id(make_cfg, tmp_path):
     k = get_task("cube_easy").k  # the full horizon
     with pytest.raises(ModelConfigError, match=rf"recorded planner=cl, horizon=2, .* horizon={k},"):
         _replay_ready(make_cfg, source, "planner=cl", "planner.horizon=full")
-    with pytest.raises(ModelConfigError, match="warm_start=True, but .* warm_start=False"):
+    with pytest.raises(
+        ModelConfigError, match="warm_start=True, budget=.*, but .* warm_start=False"
+    ):
         _replay_ready(make_cfg, source, "planner=cl", "planner.horizon=2", "warm_start=off")
     with pytest.raises(ModelConfigError, match="recorded planner=cl, .* planner=ol"):
         _replay_ready(make_cfg, source, "planner=ol")
+    budget = k  # the study's 2k/N for N = 2
+    assert len(_replay_ready(make_cfg, source, "planner=cl", "planner.horizon=2",
+                             f"planner.budget={budget}").recorded) == 2  # fmt: skip
+    with pytest.raises(ModelConfigError, match=rf"budget={budget}, but .* budget=3"):
+        _replay_ready(make_cfg, source, "planner=cl", "planner.horizon=2", "planner.budget=3")
 
 
 def test_a_source_trial_json_that_is_not_a_record_is_a_clear_error(make_cfg, tmp_path):

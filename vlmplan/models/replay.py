@@ -28,7 +28,7 @@ from vlmplan.uris import redact, register_uri_secrets
 
 # What a scenario run records of its planner (its params, as vlmplan.tracking writes them),
 # compared with the replaying job's.
-PLANNER_PARAMS = ("planner", "horizon", "warm_start")
+PLANNER_PARAMS = ("planner", "horizon", "warm_start", "budget")
 
 
 class ReplayModel(ModelBase):
@@ -92,7 +92,8 @@ class ReplayModel(ModelBase):
 
     def _expected_planner(self) -> dict[str, str]:
         """This job's planner as a scenario run records it: its id, resolved horizon (for the
-        task's k) and warm start; from the planner's id alone where only that is known."""
+        task's k), warm start and query budget; from the planner's id alone where only that is
+        known."""
         want = self.expect_planner
         if want is None:
             return {}
@@ -107,7 +108,7 @@ class ReplayModel(ModelBase):
         if self.expect_env is None:
             return {"planner": planner.id}
         spec = planner.resolve(get_task(self.expect_env).k)
-        recorded = (spec.id, str(spec.horizon), str(spec.warm_start))
+        recorded = (spec.id, str(spec.horizon), str(spec.warm_start), str(spec.budget))
         return dict(zip(PLANNER_PARAMS, recorded, strict=True))
 
     def _check_source(self, what: str, want: dict[str, str]) -> None:
