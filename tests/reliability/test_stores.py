@@ -404,6 +404,33 @@ def test_an_edited_prompt_is_another_scenario(make_cfg, tmp_path, monkeypatch):
     assert sorted(table["n_valid"].tolist()) == [1, 2]  # two rows, never one of mixed prompts
 
 
+def test_every_prompt_file_is_in_the_key(monkeypatch):
+    """Each planner template the package ships enters every task's prompts digest, and each
+    other prompt file is a task's description (which ``test_an_edited_prompt_is_another_scenario``
+    edits): a template file added to ``vlmplan/prompts`` without joining the digest fails here."""
+    from importlib.resources import files
+
+    from vlmplan import scenario
+    from vlmplan.tasks import get_task, task_ids
+
+    shipped = {p.name for p in Path(str(files("vlmplan") / "prompts")).glob("*.txt")}
+    planners = {f"{name}.txt" for name in scenario.PLANNER_TEMPLATES}
+    assert planners <= shipped
+    assert shipped - planners == {Path(get_task(t).prompt_path()).name for t in task_ids()}
+    before = {t: scenario.prompts_digest(t) for t in task_ids()}
+    original = Path.read_text
+    for name in sorted(planners):
+        with monkeypatch.context() as patched:
+
+            def edited(self, *args, _name=name, **kwargs):
+                text = original(self, *args, **kwargs)
+                return text + " " if self.name == _name else text
+
+            patched.setattr(Path, "read_text", edited)
+            changed = {t for t in task_ids() if scenario.prompts_digest(t) != before[t]}
+        assert changed == set(task_ids()), name
+
+
 def test_a_resume_by_other_code_warns_names_it_and_strict_refuses(
     make_cfg, tmp_path, monkeypatch, caplog
 ):
