@@ -69,16 +69,17 @@ def _host(host: str) -> str:
 
 def identity(uri: str) -> str:
     """One spelling per store: the resolved file of a SQLite store; for a server, the scheme
-    and host in lower case, a loopback name as ``localhost``, the port written out, no
-    credentials, no trailing ``/``. What the locks are keyed on."""
+    (without a database driver: ``postgresql+psycopg2`` is ``postgresql``) and host in lower
+    case, a loopback name as ``localhost``, the port written out, no credentials, no trailing
+    ``/``. What the locks are keyed on."""
     path = sqlite_path(uri)
     if path is not None:
         return SQLITE + str(path.resolve())
     parts = urllib.parse.urlsplit(uri)
     if not parts.netloc:
         return uri
-    scheme = parts.scheme.lower()
-    port = parts.port or _DEFAULT_PORTS.get(scheme.split("+")[0])
+    scheme = parts.scheme.lower().split("+")[0]  # a database's driver is not another store
+    port = parts.port or _DEFAULT_PORTS.get(scheme)
     netloc = _host(parts.hostname or "") + (f":{port}" if port else "")  # no user: one store
     return urllib.parse.urlunsplit((scheme, netloc, parts.path.rstrip("/"), parts.query, ""))
 

@@ -60,6 +60,9 @@ def test_one_store_spelled_two_ways_is_one_lock(tmp_path, monkeypatch):
         ("https://user:pw@Example.org/", "https://other@example.org:443"),
         ("http://bob:x@127.0.0.1:5000", "http://localhost:5000/"),
         (uris.sqlite_uri(tmp_path / "m.db"), f"sqlite:///{tmp_path}/./sub/../m.db"),
+        ("postgresql://me:secret@DB.example:5432/mlflow", "postgresql://db.example/mlflow/"),
+        ("postgresql+psycopg2://me@localhost/m", "postgresql://127.0.0.1:5432/m"),
+        ("mysql+pymysql://u:p@Host/m", "mysql://host:3306/m"),
     ]
     for a, b in same:
         assert locks.lock_path(a, "vlmplan", "k") == locks.lock_path(b, "vlmplan", "k"), (a, b)
