@@ -4,10 +4,11 @@ Hydra's default folders carry the process id (``${vlmplan.pid:}``) and, in a swe
 label made safe for a file name (``${vlmplan.model_dir:}``), so two jobs started in the same
 second never share one. A folder the user names (``hydra.run.dir``) stays as given: a job holds
 a lock on it while it runs (:func:`job_folder`), and a job that finds it held by another live
-job, or holding the records of another scenario (``.vlmplan-scenario`` names the one that wrote
-there), writes into a fresh folder inside it (``job-<pid>-XXXX``), saying so. A rerun of the
-same scenario writes into the same folder (its trials' files replaced by their newer records,
-whose runs are the ones the store counts); a job uploads only the files it wrote.
+job, or holding the records of another scenario or store (``.vlmplan-scenario`` names the
+:class:`Claim` that wrote there), writes into a folder inside it (``job-<pid>-XXXX``: the one
+its scenario wrote into before, else a fresh one), saying so. A rerun of the same scenario in
+the same store writes where it wrote (its trials' files replaced by their newer records, whose
+runs are the ones the store counts); a job uploads only the files it wrote.
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import json
 import logging
 import os
 import re
 import socket
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -67,41 +70,82 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("vlmplan.model_dir", model_dir, replace=True)
 
 
+@dataclass(frozen=True)
+class Claim:
+    """Whose records a folder holds: a scenario's (its key) in a store (its one spelling and
+    the experiment; ``untracked`` without tracking)."""
+
+    scenario: str
+    store: str
+
+    def text(self) -> str:
+        return f"{self.scenario}\n{self.store}"
+
+
 @contextlib.contextmanager
-def job_folder(out_dir: Path, scenario_key: str | None = None) -> Iterator[Path]:
+def job_folder(out_dir: Path, claim: Claim | None = None) -> Iterator[Path]:
     """The folder this job writes into, locked for as long as the job runs: ``out_dir``, or a
-    fresh folder inside it when another live job holds it or it holds the records of a
-    scenario other than ``scenario_key``."""
+    folder inside it when another live job holds it or it holds the records of another
+    scenario or store than ``claim`` (the one a job of the same claim wrote into before, where
+    free, else a fresh one)."""
     out_dir = Path(out_dir)
     with contextlib.ExitStack() as held:
         handle = _try_lock(out_dir)
-        other = _scenario_in(out_dir) if handle is not None else None
-        if handle is None or (other is not None and other != scenario_key):
-            if handle is not None:
-                handle.close()
-            why = (
-                f"in use by another job ({_holder(out_dir)})"
-                if handle is None
-                else f"holds the records of another scenario ({other})"
-            )
-            fresh = Path(tempfile.mkdtemp(prefix=f"job-{os.getpid()}-", dir=out_dir))
-            os.chmod(fresh, 0o755)  # mkdtemp makes it private; records are for reading
-            log.warning("%s %s: this job writes into %s", out_dir, why, fresh)
-            handle = _try_lock(fresh)
-            assert handle is not None, f"a fresh folder {fresh} is locked"
-            out_dir = fresh
+        why = None
+        if handle is None:
+            why = f"is in use by another job ({_holder(out_dir)})"
+        elif claim is not None and not _ours(out_dir, claim):
+            handle.close()
+            why = f"holds the records of another scenario or store ({_claimed(out_dir)!r})"
+        if why is not None:
+            out_dir, handle = _inside(out_dir, claim)
+            log.warning("%s %s: this job writes into %s", out_dir.parent, why, out_dir)
         held.enter_context(handle)
-        if scenario_key is not None and _scenario_in(out_dir) is None:
-            (out_dir / SCENARIO_NAME).write_text(scenario_key + "\n", encoding="utf-8")
+        if claim is not None and _claimed(out_dir) is None:
+            (out_dir / SCENARIO_NAME).write_text(claim.text() + "\n", encoding="utf-8")
         yield out_dir
 
 
-def _scenario_in(folder: Path) -> str | None:
-    """The key of the scenario whose records ``folder`` holds, if a job wrote there."""
+def _claimed(folder: Path) -> str | None:
+    """Whose records ``folder`` holds: its ``.vlmplan-scenario``; else the scenario key of its
+    ``scenario.json`` (records written before there were claims); None if no job wrote there.
+    A claim that cannot be read is nobody's (``unreadable``): the folder is left alone."""
     try:
-        return (folder / SCENARIO_NAME).read_text(encoding="utf-8").strip() or None
-    except OSError:
+        return (folder / SCENARIO_NAME).read_bytes().decode("utf-8").strip() or None
+    except FileNotFoundError:
+        pass
+    except (OSError, UnicodeDecodeError):
+        return "unreadable"
+    try:
+        recorded = json.loads((folder / "scenario.json").read_bytes())
+    except FileNotFoundError:
         return None
+    except (OSError, ValueError):
+        return "unreadable"
+    return str(recorded.get("scenario")) if isinstance(recorded, dict) else "unreadable"
+
+
+def _ours(folder: Path, claim: Claim) -> bool:
+    """Whether ``folder`` is free for ``claim``'s records: no job wrote there, or one of the
+    same claim did (of the same scenario, where it was written before there were claims)."""
+    held = _claimed(folder)
+    return held is None or held in (claim.text(), claim.scenario)
+
+
+def _inside(out_dir: Path, claim: Claim | None) -> tuple[Path, Any]:
+    """A folder inside ``out_dir`` and its lock: the ``job-*`` folder of ``claim`` that no live
+    job holds (a rerun finds its records where it left them), else a fresh one."""
+    if claim is not None:
+        for folder in sorted(out_dir.glob("job-*")):
+            if folder.is_dir() and _claimed(folder) == claim.text():
+                handle = _try_lock(folder)
+                if handle is not None:
+                    return folder, handle
+    fresh = Path(tempfile.mkdtemp(prefix=f"job-{os.getpid()}-", dir=out_dir))
+    os.chmod(fresh, 0o755)  # mkdtemp makes it private; records are for reading
+    handle = _try_lock(fresh)
+    assert handle is not None, f"a fresh folder {fresh} is locked"
+    return fresh, handle
 
 
 def _try_lock(folder: Path) -> Any:

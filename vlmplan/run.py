@@ -81,9 +81,13 @@ def run_scenario(
     return the scenario's metrics over all of its recorded trials. The records go to
     ``out_dir``, or to a fresh folder inside it while another job writes there
     (:func:`vlmplan.jobdir.job_folder`; the result's ``out_dir`` says which)."""
-    from vlmplan.jobdir import job_folder
+    from vlmplan.jobdir import Claim, job_folder
+    from vlmplan.uris import identity, resolve_uri
 
-    with job_folder(out_dir, scenario_of(cfg).key) as own_dir:
+    store = "untracked"
+    if cfg.tracking.enabled:
+        store = f"{identity(resolve_uri(cfg.tracking.uri))} {cfg.tracking.experiment}"
+    with job_folder(out_dir, Claim(scenario_of(cfg).key, store)) as own_dir:
         return _run_scenario(cfg, own_dir, model, on_trial)
 
 

@@ -151,24 +151,53 @@ def test_sweep_job_folders_are_named_by_the_model_label(tmp_path):
     assert str(os.getpid()) in str(OmegaConf.select(cfg, "hydra.sweep.dir"))
 
 
-def test_a_later_job_of_another_scenario_in_a_given_folder_leaves_its_records(make_cfg, tmp_path,
-                                                                              caplog):  # fmt: skip
-    """One job after another into one folder (``hydra.run.dir``): a job of another scenario
-    writes into a fresh folder inside it and deletes or replaces none of the first's files; a
-    rerun of the first scenario writes where it wrote."""
+def test_a_later_job_of_another_scenario_in_a_given_folder_leaves_its_records(
+    make_cfg, tmp_path, caplog
+):
+    """One job after another into one folder (``hydra.run.dir``): a job of another scenario,
+    or of the same scenario in another store, writes into a folder inside it and deletes or
+    replaces none of the first's files; a rerun writes where its scenario wrote before."""
     from vlmplan.run import run_scenario
 
+    def files(folder: Path) -> dict[Path, bytes]:
+        return {
+            p: p.read_bytes() for p in folder.rglob("*") if p.is_file() and ".vlmplan" not in p.name
+        }
+
     shared = tmp_path / "shared"
-    first = run_scenario(make_cfg("env=cube_easy", "planner=ol", *ORACLE), shared)
+    oracle = ("env=cube_easy", "planner=ol", *ORACLE)
+    first = run_scenario(make_cfg(*oracle), shared)
     assert first.out_dir == shared
-    before = {
-        p: p.read_bytes() for p in shared.rglob("*") if p.is_file() and ".vlmplan" not in p.name
-    }
+    before = files(shared)
     assert any(p.name == "trial.json" for p in before)
     second = run_scenario(make_cfg("env=cube_easy", "planner=ol", "trials=1", *NOISY), shared)
     assert second.out_dir.parent == shared and re.fullmatch(r"job-\d+-\w+", second.out_dir.name)
-    assert "holds the records of another scenario" in caplog.text
+    assert "holds the records of another scenario or store" in caplog.text
+    other_store = f"tracking.uri=sqlite:///{tmp_path / 'other.db'}"
+    third = run_scenario(make_cfg(*oracle, other_store), shared)
+    assert third.out_dir.parent == shared and third.out_dir != second.out_dir
     assert {p: p.read_bytes() for p in before} == before  # every file of the first as it was
-    assert (second.out_dir / "trials").is_dir()
-    again = run_scenario(make_cfg("env=cube_easy", "planner=ol", "rerun=true", *ORACLE), shared)
-    assert again.out_dir == shared
+    # reruns write where their scenario wrote: the given folder, the same job-* folder
+    assert run_scenario(make_cfg(*oracle, "rerun=true"), shared).out_dir == shared
+    again = run_scenario(make_cfg("env=cube_easy", "planner=ol", "trials=1", *NOISY), shared)
+    assert again.out_dir == second.out_dir
+
+
+def test_records_from_before_claims_and_an_unreadable_claim_are_left_alone(make_cfg, tmp_path):
+    """A folder whose records predate the claim file is its scenario.json's scenario's; one
+    whose claim cannot be read (not UTF-8, a folder) is nobody's: a job writes beside it."""
+    from vlmplan.jobdir import SCENARIO_NAME
+    from vlmplan.run import run_scenario
+
+    oracle = make_cfg("env=cube_easy", "planner=ol", "trials=1", *ORACLE)
+    old = tmp_path / "old"
+    run_scenario(oracle, old)
+    (old / SCENARIO_NAME).unlink()  # as a version before the claims left it
+    assert run_scenario(oracle, old).out_dir == old
+    cl_short = make_cfg("env=cube_easy", "planner=cl_short", "trials=1", *ORACLE)
+    assert run_scenario(cl_short, old).out_dir.parent == old
+    for name, spoil in (("bytes", lambda p: p.write_bytes(b"\xff\xfe")), ("folder", Path.mkdir)):
+        folder = tmp_path / name
+        folder.mkdir()
+        spoil(folder / SCENARIO_NAME)
+        assert run_scenario(oracle, folder).out_dir.parent == folder
