@@ -78,20 +78,46 @@ def _write_all(
 
     written = write_tables(summary, out)
     written += write_figures(summary, out)
-    written += write_failures(summary, out, uri, experiment)  # "Why trials fail" (#28 item 1)
     notes: list[str] = []  # for the page's head
-    written += _scene_figure(summary, out, uri, experiment, notes)
-    from analysis.paired_runs import write_paired_runs  # the paired views' trials (#28 item 2)
+    readable = _store_readable(uri, experiment, notes)
+    links: dict[str, str] = {}
+    if readable:
+        from analysis.paired_runs import write_paired_runs  # the paired views' trials (#28)
 
-    written += write_paired_runs(summary, out, uri, experiment, ui.rstrip("/"))
+        written += write_failures(summary, out, uri, experiment)  # "Why trials fail" (#28)
+        written += _scene_figure(summary, out, uri, experiment, notes)
+        written += write_paired_runs(summary, out, uri, experiment, ui.rstrip("/"))
+        links = run_links(summary, uri, experiment, ui.rstrip("/"))
     found = observations(summary, use_holm)
     sentences = markdown(found)
     for name, text in (("observations.json", to_json(found)), ("observations.md", sentences)):
         write_atomic(out / name, text)
         written.append(out / name)
-    links = run_links(summary, uri, experiment, ui.rstrip("/"))
     written.append(write_page(summary, out, sentences, links, notes))
     return [p.name for p in written]
+
+
+def _store_readable(uri: str, experiment: str, notes: list[str]) -> bool:
+    """Whether the parts read from the store can be made: a store that is not there has none
+    (each part says so itself); one that fails or does not answer leaves them out, the rest of
+    the report being the summary's alone, and the page and the log say why."""
+    from vlmplan.store import from_store, open_experiment, store_exists, store_failure
+
+    if not store_exists(uri):
+        return True
+    try:
+        open_experiment(uri, experiment)
+    except Exception as err:
+        if not from_store(err):
+            raise
+        note = (
+            f"{store_failure(uri, err)}: the parts read from it (why trials fail, the scene "
+            "figure, the paired views, the links to the runs) are left out"
+        )
+        log.warning("%s", note)
+        notes.append(note)
+        return False
+    return True
 
 
 def _scene_figure(

@@ -23,6 +23,7 @@ import os
 import socket
 import stat
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -81,7 +82,7 @@ def _acquire(path: Path, waiting: str | None) -> int:
     while True:
         fd = _open(path)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _lock_now(fd)
         except BlockingIOError:
             if waiting:
                 holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
@@ -95,6 +96,20 @@ def _acquire(path: Path, waiting: str | None) -> int:
         if same:
             return fd
         os.close(fd)  # its holder deleted it on release: lock the one at the path now
+
+
+def _lock_now(fd: int) -> None:
+    """Lock ``fd`` without waiting, trying again for a moment: a job pruning left lock files
+    (:func:`prune_left_locks`) holds each for microseconds, and a waiter must not report it as
+    a job running the scenario."""
+    for pause in (0.0, 0.01, 0.05):
+        time.sleep(pause)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            continue
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
 
 
 @contextlib.contextmanager

@@ -82,11 +82,18 @@ def from_store(err: BaseException) -> bool:
     """Whether an error came out of MLflow or its connection (a trial's own errors are caught
     in the trial)."""
     import requests
+    import sqlalchemy.exc  # MLflow's alone here: the project's own SQLite files use sqlite3
     from mlflow.exceptions import MlflowException
 
+    kinds = (
+        TrackingError,
+        MlflowException,
+        requests.exceptions.RequestException,
+        sqlalchemy.exc.SQLAlchemyError,
+    )
     seen: BaseException | None = err
     for _ in range(8):
-        if isinstance(seen, (TrackingError, MlflowException, requests.exceptions.RequestException)):
+        if isinstance(seen, kinds):
             return True
         seen = seen.__cause__ or seen.__context__ if seen is not None else None
     return False
@@ -102,14 +109,54 @@ def store_failure(uri: str, err: BaseException) -> str:
     )
 
 
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def sqlite_problem(path: Path) -> str | None:
+    """What makes an existing ``path`` no SQLite database: a folder, or a file of another kind
+    (MLflow would retry opening it for a minute and a half, then raise)."""
+    if path.is_dir():
+        return "it is a folder"
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+    except OSError as err:
+        return f"it cannot be read ({err.strerror or err})"
+    return None if not head or head == SQLITE_HEADER else "it is not an SQLite database"
+
+
+def holds_mlflow(path: Path) -> bool:
+    """Whether the SQLite file ``path`` holds MLflow's tables (read only: a reader must not
+    make them in an empty file or another program's database)."""
+    try:
+        with contextlib.closing(
+            sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        ) as db:
+            found = db.execute(
+                "select 1 from sqlite_master where type = 'table' and name = 'experiments'"
+            ).fetchone()
+    except sqlite3.Error:
+        return False
+    return found is not None
+
+
 def check_store(uri: str, timeout_s: float = 5.0, wait_s: float = WAIT_S) -> None:
-    """Before the first trial: a tracking server must answer within seconds, else
-    :class:`TrackingError` naming it (a SQLite file is checked by opening it). Sets the wait
-    budget of every later call (:func:`configure_waits`). Credentials in the URI
-    (``http://user:pass@host``) are sent as basic authentication and never shown."""
+    """Before the first trial: a tracking server must answer within seconds (within
+    ``wait_s`` where that is shorter), else :class:`TrackingError` naming it; a SQLite path
+    that is there must be an SQLite file. Sets the wait budget of every later call
+    (:func:`configure_waits`). Credentials in the URI (``http://user:pass@host``) are sent as
+    basic authentication and never shown."""
     configure_waits(uri, wait_s)
+    path = sqlite_path(uri)
+    problem = sqlite_problem(path) if path is not None and path.exists() else None
+    if problem is not None:
+        raise TrackingError(
+            f"the MLflow store {redact(uri)} cannot be used: {problem}; point tracking.uri (or "
+            "MLFLOW_TRACKING_URI) at an MLflow SQLite file, a new one, or a tracking server"
+        )
     if not uri.startswith(("http://", "https://")):
         return
+    timeout_s = min(timeout_s, wait_s)
     import base64
     import urllib.error
     import urllib.request
@@ -174,7 +221,13 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
     from mlflow.tracking import MlflowClient
 
     check_store(uri, wait_s=_reader_wait_s[0])  # a server that does not answer: in seconds
+    path = sqlite_path(uri)
     with store_init_lock(uri):  # never read a store that another process is creating
+        if path is not None and path.exists() and not holds_mlflow(path):
+            raise TrackingError(
+                f"no MLflow store in {redact(uri)}: the file holds no MLflow tables (an empty "
+                "file, or another program's database); it is left as it is"
+            )
         client = MlflowClient(tracking_uri=uri)
         experiment = retrying("get experiment", lambda: client.get_experiment_by_name(name))
     return client, experiment.experiment_id if experiment is not None else None

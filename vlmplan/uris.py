@@ -76,9 +76,9 @@ def identity(uri: str) -> str:
     if path is not None:
         return SQLITE + str(path.resolve())
     parts = urllib.parse.urlsplit(uri)
-    if not parts.netloc:
-        return uri
     scheme = parts.scheme.lower().split("+")[0]  # a database's driver is not another store
+    if not parts.netloc:  # a database by its socket (postgresql+psycopg2:///m?host=/run/...)
+        return urllib.parse.urlunsplit((scheme, "", parts.path.rstrip("/"), parts.query, ""))
     port = parts.port or _DEFAULT_PORTS.get(scheme)
     netloc = _host(parts.hostname or "") + (f":{port}" if port else "")  # no user: one store
     return urllib.parse.urlunsplit((scheme, netloc, parts.path.rstrip("/"), parts.query, ""))

@@ -63,6 +63,7 @@ def test_one_store_spelled_two_ways_is_one_lock(tmp_path, monkeypatch):
         ("postgresql://me:secret@DB.example:5432/mlflow", "postgresql://db.example/mlflow/"),
         ("postgresql+psycopg2://me@localhost/m", "postgresql://127.0.0.1:5432/m"),
         ("mysql+pymysql://u:p@Host/m", "mysql://host:3306/m"),
+        ("postgresql+psycopg2:///m?host=/run/pg", "postgresql:///m/?host=/run/pg"),
     ]
     for a, b in same:
         assert locks.lock_path(a, "vlmplan", "k") == locks.lock_path(b, "vlmplan", "k"), (a, b)
@@ -353,6 +354,67 @@ def test_the_analysis_says_a_store_failed_in_its_budget_without_the_password(tmp
         assert password not in failed.stderr + failed.stdout
         assert "Traceback" not in failed.stderr
     assert not (tmp_path / "s.csv").exists()
+
+
+def test_a_sqlite_path_that_is_no_mlflow_store_is_said_so_and_left_as_it_is(tmp_path):
+    """Junk, a folder, an empty file, another program's database: the analysis says what the
+    path is, exit 4, and writes nothing into it (before: MLflow retried a folder for 1 min 44 s,
+    then a traceback; it made its tables in an empty file or another program's database); a
+    job refuses the first two as fast."""
+    import sqlite3
+
+    (tmp_path / "junk.db").write_text("junk")
+    (tmp_path / "folder.db").mkdir()
+    (tmp_path / "empty.db").write_bytes(b"")
+    with sqlite3.connect(tmp_path / "other.db") as db:
+        db.execute("create table t (a)")
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("*.db") if p.is_file()}
+    said = {
+        "junk": "it is not an SQLite database",
+        "folder": "it is a folder",
+        "empty": "holds no MLflow tables",
+        "other": "holds no MLflow tables",
+    }
+    for name, what in said.items():
+        uri = f"sqlite:///{tmp_path / name}.db"
+        run = _analysis(tmp_path, "summary", "--tracking-uri", uri, "--out", "s.csv")
+        assert run.returncode == 4 and what in run.stderr, (name, run.stderr[-2000:])
+        assert "Traceback" not in run.stderr
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("*.db") if p.is_file()} == before
+    job = _job(tmp_path, f"sqlite:///{tmp_path / 'junk.db'}")
+    assert job.returncode == 4 and "it is not an SQLite database" in job.stderr, job.stderr[-2000:]
+
+
+def test_the_health_check_waits_no_longer_than_the_budget():
+    """A server that takes the connection and never answers: the health check gives up within
+    a short budget (before: always 5 s)."""
+    import socket
+
+    from vlmplan.store import TrackingError, check_store
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        start = time.monotonic()
+        with pytest.raises(TrackingError, match="does not answer"):
+            check_store(f"http://127.0.0.1:{silent.getsockname()[1]}", wait_s=0.5)
+        assert time.monotonic() - start < 4.0
+
+
+def test_a_report_beside_a_store_that_fails_is_the_summarys_alone(tmp_path):
+    """The report needs the store only for the parts drawn from it: a store that does not
+    answer leaves those out, said on the page, and the rest is written (before: exit 4)."""
+    summary = ROOT / "tests" / "analysis" / "data" / "summary_small.csv"
+    with _Store(hang_s=0) as gone:
+        port = gone.port
+    uri = f"http://alice:pw-Zq81xLmN@127.0.0.1:{port}"
+    run = _analysis(tmp_path, "report", "--summary", str(summary), "--out", "rep",
+                    "--tracking-uri", uri, "--wait-s", "4")  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert "the parts read from it" in page and "alice:***@127.0.0.1" in page
+    assert "pw-Zq81xLmN" not in page + run.stderr + run.stdout
+    assert (tmp_path / "rep" / "observations.md").exists()
 
 
 def test_redaction_hides_every_password_in_text(monkeypatch):
