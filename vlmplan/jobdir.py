@@ -31,7 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 LOCK_NAME = ".vlmplan-job.lock"  # held (flock) by the live job writing into the folder
-SCENARIO_NAME = ".vlmplan-scenario"  # the key of the scenario whose records the folder holds
+SCENARIO_NAME = ".vlmplan-scenario"  # the Claim whose records the folder holds
 NAME_LIMIT = 60  # characters of a label kept in a folder name
 
 

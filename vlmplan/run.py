@@ -79,8 +79,9 @@ def run_scenario(
 ) -> ScenarioResult:
     """Run the job's trials (those not yet recorded, unless ``rerun``), record each, and
     return the scenario's metrics over all of its recorded trials. The records go to
-    ``out_dir``, or to a fresh folder inside it while another job writes there
-    (:func:`vlmplan.jobdir.job_folder`; the result's ``out_dir`` says which)."""
+    ``out_dir``, or to a folder inside it while another job writes there or it holds the
+    records of another scenario or store (:func:`vlmplan.jobdir.job_folder`; the result's
+    ``out_dir`` says which)."""
     from vlmplan.jobdir import Claim, job_folder
     from vlmplan.uris import identity, resolve_uri
 
