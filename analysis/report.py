@@ -102,22 +102,27 @@ def _store_readable(uri: str, experiment: str, notes: list[str]) -> bool:
     (each part says so itself); one that fails or does not answer leaves them out, the rest of
     the report being the summary's alone, and the page and the log say why."""
     from vlmplan.store import from_store, open_experiment, store_exists, store_failure
+    from vlmplan.uris import redact
 
     if not store_exists(uri):
         return True
+    left_out = (
+        "the parts read from it (why trials fail, the scene figure, the paired views, the "
+        "links to the runs) are left out"
+    )
     try:
-        open_experiment(uri, experiment)
+        _, experiment_id = open_experiment(uri, experiment)
     except Exception as err:
         if not from_store(err):
             raise
-        note = (
-            f"{store_failure(uri, err)}: the parts read from it (why trials fail, the scene "
-            "figure, the paired views, the links to the runs) are left out"
-        )
-        log.warning("%s", note)
-        notes.append(note)
-        return False
-    return True
+        note = f"{store_failure(uri, err)}: {left_out}"
+    else:
+        if experiment_id is not None:
+            return True
+        note = f"no experiment {experiment!r} in the store at {redact(uri)}: {left_out}"
+    log.warning("%s", note)
+    notes.append(note)
+    return False
 
 
 def _scene_figure(

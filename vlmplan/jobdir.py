@@ -29,6 +29,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from vlmplan.records import write_atomic
+
 log = logging.getLogger(__name__)
 LOCK_NAME = ".vlmplan-job.lock"  # held (flock) by the live job writing into the folder
 SCENARIO_NAME = ".vlmplan-scenario"  # the Claim whose records the folder holds
@@ -96,38 +98,54 @@ def job_folder(out_dir: Path, claim: Claim | None = None) -> Iterator[Path]:
             why = f"is in use by another job ({_holder(out_dir)})"
         elif claim is not None and not _ours(out_dir, claim):
             handle.close()
-            why = f"holds the records of another scenario or store ({_claimed(out_dir)!r})"
+            shown = (_claimed(out_dir) or "").replace("\n", " in ")
+            why = f"holds the records of another scenario or store ({shown})"
         if why is not None:
             out_dir, handle = _inside(out_dir, claim)
             log.warning("%s %s: this job writes into %s", out_dir.parent, why, out_dir)
         held.enter_context(handle)
-        if claim is not None and _claimed(out_dir) is None:
-            (out_dir / SCENARIO_NAME).write_text(claim.text() + "\n", encoding="utf-8")
+        if claim is not None and _marker(out_dir) != claim.text():
+            # no claim file, or one from before claims named the store: this job's, whole
+            write_atomic(out_dir / SCENARIO_NAME, claim.text() + "\n")
         yield out_dir
 
 
 def _claimed(folder: Path) -> str | None:
-    """Whose records ``folder`` holds: its ``.vlmplan-scenario``; else the scenario key of its
-    ``scenario.json`` (records written before there were claims); None if no job wrote there.
-    A claim that cannot be read is nobody's (``unreadable``): the folder is left alone."""
-    try:
-        return (folder / SCENARIO_NAME).read_bytes().decode("utf-8").strip() or None
-    except FileNotFoundError:
-        pass
-    except (OSError, UnicodeDecodeError):
-        return "unreadable"
+    """Whose records ``folder`` holds: its ``.vlmplan-scenario``; else its ``scenario.json``'s
+    scenario and store (the scenario alone for records from before claims); None if no job
+    wrote there. A claim that cannot be read is nobody's (``unreadable``): the folder is left
+    alone."""
+    marker = _marker(folder)
+    if marker is not None:
+        return marker
     try:
         recorded = json.loads((folder / "scenario.json").read_bytes())
     except FileNotFoundError:
         return None
     except (OSError, ValueError):
         return "unreadable"
-    return str(recorded.get("scenario")) if isinstance(recorded, dict) else "unreadable"
+    if not isinstance(recorded, dict):
+        return "unreadable"
+    if "store" in recorded:  # recorded beside the claim since it names the store
+        return Claim(str(recorded.get("scenario")), str(recorded["store"])).text()
+    return str(recorded.get("scenario"))
+
+
+def _marker(folder: Path) -> str | None:
+    """The claim file's text: None where there is none, ``unreadable`` where it cannot be read
+    (not UTF-8, a folder)."""
+    try:
+        return (folder / SCENARIO_NAME).read_bytes().decode("utf-8").strip() or None
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError):
+        return "unreadable"
 
 
 def _ours(folder: Path, claim: Claim) -> bool:
     """Whether ``folder`` is free for ``claim``'s records: no job wrote there, or one of the
-    same claim did (of the same scenario, where it was written before there were claims)."""
+    same claim did (of the same scenario, where its records predate claims naming the store:
+    the job then writes the whole claim)."""
     held = _claimed(folder)
     return held is None or held in (claim.text(), claim.scenario)
 

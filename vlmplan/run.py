@@ -18,6 +18,7 @@ from omegaconf import DictConfig
 import vlmplan.config  # noqa: F401  (installs the model facts scenario_of needs)
 from vlmplan.budget import gated, spend_gate
 from vlmplan.config import auto_in_flight, resolved_trial_workers
+from vlmplan.jobdir import Claim
 from vlmplan.metrics import ScenarioMetrics, TrialOutcome, scenario_metrics
 from vlmplan.models import build_model
 from vlmplan.models.base import PlannerModel
@@ -82,14 +83,20 @@ def run_scenario(
     ``out_dir``, or to a folder inside it while another job writes there or it holds the
     records of another scenario or store (:func:`vlmplan.jobdir.job_folder`; the result's
     ``out_dir`` says which)."""
-    from vlmplan.jobdir import Claim, job_folder
+    from vlmplan.jobdir import job_folder
+
+    with job_folder(out_dir, folder_claim(cfg)) as own_dir:
+        return _run_scenario(cfg, own_dir, model, on_trial)
+
+
+def folder_claim(cfg: DictConfig) -> Claim:
+    """Whose records a job of ``cfg`` writes: its scenario's, in its store and experiment."""
     from vlmplan.uris import identity, resolve_uri
 
     store = "untracked"
     if cfg.tracking.enabled:
         store = f"{identity(resolve_uri(cfg.tracking.uri))} {cfg.tracking.experiment}"
-    with job_folder(out_dir, Claim(scenario_of(cfg).key, store)) as own_dir:
-        return _run_scenario(cfg, own_dir, model, on_trial)
+    return Claim(scenario_of(cfg).key, store)
 
 
 @dataclass(frozen=True)
@@ -200,6 +207,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
         "trial_workers": resolved_trial_workers(job.cfg),  # how it ran: auto resolved
         "requests_in_flight_max": auto_in_flight(job.cfg),  # auto's share; null: no bound
         "mlflow_run_id": run_id,
+        "store": folder_claim(job.cfg).store,  # the store's one spelling, no password
     }
     write_atomic(job.out_dir / "scenario.json", json.dumps(scenario_json, indent=2))
     uri = tracker.uri if tracker else None

@@ -125,19 +125,26 @@ def sqlite_problem(path: Path) -> str | None:
     return None if not head or head == SQLITE_HEADER else "it is not an SQLite database"
 
 
-def holds_mlflow(path: Path) -> bool:
-    """Whether the SQLite file ``path`` holds MLflow's tables (read only: a reader must not
-    make them in an empty file or another program's database)."""
+def sqlite_tables(path: Path, timeout_s: float = 1.0) -> set[str] | None:
+    """The tables of the SQLite file ``path``, read only (a reader must not make MLflow's in an
+    empty file or another program's database); None when that cannot be told now (the file is
+    locked by a writer, or cannot be opened): MLflow's own calls then wait or fail as usual."""
     try:
-        with contextlib.closing(
-            sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-        ) as db:
-            found = db.execute(
-                "select 1 from sqlite_master where type = 'table' and name = 'experiments'"
-            ).fetchone()
+        uri = f"{path.resolve().as_uri()}?mode=ro"
+        with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=timeout_s)) as db:
+            rows = db.execute("select name from sqlite_master where type = 'table'").fetchall()
     except sqlite3.Error:
-        return False
-    return found is not None
+        return None
+    return {str(name) for (name,) in rows}
+
+
+def foreign_tables(path: Path) -> str | None:
+    """Another program's tables in the SQLite file ``path`` (none of them MLflow's), named; None
+    for an MLflow store, an empty file, or one that cannot be read now."""
+    tables = sqlite_tables(path) if path.exists() else None
+    if not tables or "experiments" in tables:
+        return None
+    return ", ".join(sorted(tables)[:5]) + (", ..." if len(tables) > 5 else "")
 
 
 def check_store(uri: str, timeout_s: float = 5.0, wait_s: float = WAIT_S) -> None:
@@ -151,8 +158,9 @@ def check_store(uri: str, timeout_s: float = 5.0, wait_s: float = WAIT_S) -> Non
     problem = sqlite_problem(path) if path is not None and path.exists() else None
     if problem is not None:
         raise TrackingError(
-            f"the MLflow store {redact(uri)} cannot be used: {problem}; point tracking.uri (or "
-            "MLFLOW_TRACKING_URI) at an MLflow SQLite file, a new one, or a tracking server"
+            f"the MLflow store {redact(uri)} cannot be used: {problem}; point tracking.uri "
+            "(--tracking-uri, MLFLOW_TRACKING_URI) at an MLflow SQLite file, a new one, or a "
+            "tracking server"
         )
     if not uri.startswith(("http://", "https://")):
         return
@@ -176,7 +184,7 @@ def check_store(uri: str, timeout_s: float = 5.0, wait_s: float = WAIT_S) -> Non
         reason = redact(str(getattr(err, "reason", err)))
         raise TrackingError(
             f"the MLflow tracking server at {redact(uri)} does not answer ({reason}); start it, "
-            "or point tracking.uri (or MLFLOW_TRACKING_URI) at a store that exists"
+            "or point tracking.uri (--tracking-uri, MLFLOW_TRACKING_URI) at a store that exists"
         ) from None
 
 
@@ -223,7 +231,8 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
     check_store(uri, wait_s=_reader_wait_s[0])  # a server that does not answer: in seconds
     path = sqlite_path(uri)
     with store_init_lock(uri):  # never read a store that another process is creating
-        if path is not None and path.exists() and not holds_mlflow(path):
+        tables = sqlite_tables(path) if path is not None and path.exists() else None
+        if tables is not None and "experiments" not in tables:
             raise TrackingError(
                 f"no MLflow store in {redact(uri)}: the file holds no MLflow tables (an empty "
                 "file, or another program's database); it is left as it is"
@@ -234,13 +243,19 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
 
 
 def open_client(uri: str) -> Any:
-    """A client of the store, with its schema made if there was none; called with
-    :func:`store_init_lock` held. A new SQLite store is a copy of an empty one that MLflow made
+    """A client of the store, with its schema made if there was none (never beside another
+    program's tables); called with :func:`store_init_lock` held. A new SQLite store is a copy of an empty one that MLflow made
     once for this user (:func:`schema_template`: MLflow's migrations take over a second), else
     MLflow makes it and the copy is kept for the next one."""
     from mlflow.tracking import MlflowClient
 
     path = sqlite_path(uri)
+    foreign = foreign_tables(path) if path is not None else None
+    if foreign is not None:  # MLflow would add its tables beside them
+        raise TrackingError(
+            f"the MLflow store {redact(uri)} cannot be used: it is another program's database "
+            f"(tables {foreign}); point tracking.uri at an MLflow SQLite file or a new one"
+        )
     new = path if path is not None and not path.exists() else None
     seeded = new is not None and _seed(new)
     client = MlflowClient(tracking_uri=uri)  # opens the store: MLflow checks its schema

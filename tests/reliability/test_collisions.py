@@ -179,6 +179,11 @@ def test_a_later_job_of_another_scenario_in_a_given_folder_leaves_its_records(
     assert {p: p.read_bytes() for p in before} == before  # every file of the first as it was
     # reruns write where their scenario wrote: the given folder, the same job-* folder
     assert run_scenario(make_cfg(*oracle, "rerun=true"), shared).out_dir == shared
+    # the claim file deleted: scenario.json names the scenario and store; a rerun writes it anew
+    (shared / ".vlmplan-scenario").unlink()
+    assert run_scenario(make_cfg(*oracle, other_store), shared).out_dir == third.out_dir
+    assert run_scenario(make_cfg(*oracle), shared).out_dir == shared
+    assert (shared / ".vlmplan-scenario").read_text().startswith(first_key(make_cfg(*oracle)))
     again = run_scenario(make_cfg("env=cube_easy", "planner=ol", "trials=1", *NOISY), shared)
     assert again.out_dir == second.out_dir
 
@@ -201,3 +206,14 @@ def test_records_from_before_claims_and_an_unreadable_claim_are_left_alone(make_
         folder.mkdir()
         spoil(folder / SCENARIO_NAME)
         assert run_scenario(oracle, folder).out_dir.parent == folder
+    dangling = tmp_path / "dangling"  # a claim that is a link to nowhere: no claim, replaced
+    dangling.mkdir()
+    (dangling / SCENARIO_NAME).symlink_to(tmp_path / "nowhere" / "x")
+    assert run_scenario(oracle, dangling).out_dir == dangling
+    assert not (dangling / SCENARIO_NAME).is_symlink() and not (tmp_path / "nowhere").exists()
+
+
+def first_key(cfg) -> str:
+    from vlmplan.scenario import scenario_of
+
+    return scenario_of(cfg).key

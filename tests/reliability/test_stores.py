@@ -383,6 +383,29 @@ def test_a_sqlite_path_that_is_no_mlflow_store_is_said_so_and_left_as_it_is(tmp_
     assert {p.name: p.read_bytes() for p in tmp_path.glob("*.db") if p.is_file()} == before
     job = _job(tmp_path, f"sqlite:///{tmp_path / 'junk.db'}")
     assert job.returncode == 4 and "it is not an SQLite database" in job.stderr, job.stderr[-2000:]
+    job = _job(tmp_path, f"sqlite:///{tmp_path / 'other.db'}")  # MLflow would add its tables
+    assert job.returncode == 4 and "another program's database (tables t)" in job.stderr
+    assert (tmp_path / "other.db").read_bytes() == before["other.db"]
+
+
+def test_a_store_locked_by_a_writer_is_not_taken_for_another_programs(tmp_path):
+    """While a writer holds the database, what tables it has cannot be told: the reader goes
+    on to MLflow's own calls, which wait for it (before: "holds no MLflow tables")."""
+    import sqlite3
+
+    from vlmplan.store import sqlite_tables
+
+    path = tmp_path / "m.db"
+    with sqlite3.connect(path) as db:
+        db.execute("create table experiments (a)")
+    writer = sqlite3.connect(path, isolation_level=None)
+    writer.execute("begin exclusive")
+    try:
+        assert sqlite_tables(path, timeout_s=0.2) is None
+    finally:
+        writer.execute("rollback")
+        writer.close()
+    assert sqlite_tables(path) == {"experiments"}
 
 
 def test_the_health_check_waits_no_longer_than_the_budget():
@@ -415,6 +438,14 @@ def test_a_report_beside_a_store_that_fails_is_the_summarys_alone(tmp_path):
     assert "the parts read from it" in page and "alice:***@127.0.0.1" in page
     assert "pw-Zq81xLmN" not in page + run.stderr + run.stdout
     assert (tmp_path / "rep" / "observations.md").exists()
+    from mlflow.tracking import MlflowClient
+
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    MlflowClient(tracking_uri=store).create_experiment("other")
+    run = _analysis(tmp_path, "report", "--summary", str(summary), "--out", "rep2",
+                    "--tracking-uri", store, "--experiment", "nope")  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "no experiment &#x27;nope&#x27;" in (tmp_path / "rep2" / "index.html").read_text()
 
 
 def test_redaction_hides_every_password_in_text(monkeypatch):
