@@ -244,9 +244,10 @@ def open_experiment(uri: str, name: str) -> tuple[Any, str | None]:
 
 def open_client(uri: str) -> Any:
     """A client of the store, with its schema made if there was none (never beside another
-    program's tables); called with :func:`store_init_lock` held. A new SQLite store is a copy of an empty one that MLflow made
-    once for this user (:func:`schema_template`: MLflow's migrations take over a second), else
-    MLflow makes it and the copy is kept for the next one."""
+    program's tables); called with :func:`store_init_lock` held. A new SQLite store is a copy
+    of an empty one that MLflow made once for this user (:func:`schema_template`: MLflow's
+    migrations take over a second), else MLflow makes it and the copy is kept for the next
+    one."""
     from mlflow.tracking import MlflowClient
 
     path = sqlite_path(uri)
