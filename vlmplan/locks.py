@@ -102,14 +102,14 @@ def _lock_now(fd: int) -> None:
     """Lock ``fd`` without waiting, trying again for a moment: a job pruning left lock files
     (:func:`prune_left_locks`) holds each for microseconds, and a waiter must not report it as
     a job running the scenario."""
-    for pause in (0.0, 0.01, 0.05):
-        time.sleep(pause)
+    for pause in (0.01, 0.05, None):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             return
         except BlockingIOError:
-            continue
-    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if pause is None:
+                raise
+            time.sleep(pause)
 
 
 @contextlib.contextmanager

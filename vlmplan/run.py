@@ -91,12 +91,17 @@ def run_scenario(
 
 def folder_claim(cfg: DictConfig) -> Claim:
     """Whose records a job of ``cfg`` writes: its scenario's, in its store and experiment."""
+    return Claim(scenario_of(cfg).key, claimed_store(cfg))
+
+
+def claimed_store(cfg: DictConfig) -> str:
+    """The store part of a folder's claim: the store's one spelling (no password) and the
+    experiment; ``untracked`` without tracking."""
     from vlmplan.uris import identity, resolve_uri
 
-    store = "untracked"
-    if cfg.tracking.enabled:
-        store = f"{identity(resolve_uri(cfg.tracking.uri))} {cfg.tracking.experiment}"
-    return Claim(scenario_of(cfg).key, store)
+    if not cfg.tracking.enabled:
+        return "untracked"
+    return f"{identity(resolve_uri(cfg.tracking.uri))} {cfg.tracking.experiment}"
 
 
 @dataclass(frozen=True)
@@ -207,7 +212,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
         "trial_workers": resolved_trial_workers(job.cfg),  # how it ran: auto resolved
         "requests_in_flight_max": auto_in_flight(job.cfg),  # auto's share; null: no bound
         "mlflow_run_id": run_id,
-        "store": folder_claim(job.cfg).store,  # the store's one spelling, no password
+        "store": claimed_store(job.cfg),  # the folder's claim (vlmplan.jobdir) names it too
     }
     write_atomic(job.out_dir / "scenario.json", json.dumps(scenario_json, indent=2))
     uri = tracker.uri if tracker else None
