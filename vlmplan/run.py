@@ -158,6 +158,7 @@ def _run_scenario(
     cfg: DictConfig, out_dir: Path, model: PlannerModel | None, on_trial: OnTrial | None
 ) -> ScenarioResult:
     job = Job.of(cfg, out_dir, model or prepare_model(cfg), on_trial)
+    warm_up(job.model)
     if not cfg.tracking.enabled:
         return _run_trials(job, None)
     from vlmplan.store import from_store, resolve_uri
@@ -178,6 +179,14 @@ def _run_scenario(
                 f"{redact(str(err))[:300]}; the trials run so far are in {out_dir / 'trials'}"
             ) from err
         raise
+
+
+def warm_up(model: PlannerModel) -> None:
+    """The model's ``warm_up`` (litellm's import, for one), where it has one: a model of the
+    :class:`~vlmplan.models.base.PlannerModel` protocol alone need not."""
+    warm = getattr(model, "warm_up", None)
+    if callable(warm):
+        warm()
 
 
 def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:

@@ -144,6 +144,10 @@ class ModelBase:
         self.timeout = float(timeout)
         self.num_retries = int(num_retries)
 
+    def warm_up(self) -> None:
+        """Load what the first query needs (an import, weights) before the job waits for its
+        store. Optional: the job calls it where a model has it (:func:`vlmplan.run.warm_up`)."""
+
 
 class PlannerModel(Protocol):
     id: str

@@ -1,8 +1,8 @@
 """Language models through litellm: hosted providers, or any OpenAI-compatible server.
 
-litellm is imported on a background thread once the model is ready (``check_ready``; about
-4 s, of which the first request waits for what is left), with its bundled price table (it
-would fetch one from the internet otherwise). Retries with exponential back-off on rate limits, timeouts,
+litellm (4 to 8 s to import) is imported by the job's own thread in :meth:`LiteLLMModel.warm_up`,
+before the job waits for its store, with its bundled price table (it would fetch one from the
+internet otherwise). Retries with exponential back-off on rate limits, timeouts,
 connection and server errors, and on an empty completion (no text, no tool call, no completion
 token: the server failed); when they run out the trial becomes invalid, with the reason. A
 failure no retry can fix (a refused key, an unknown model, a rejected request) raises
@@ -45,15 +45,13 @@ from vlmplan.retry import Stopped, retry
 
 log = logging.getLogger(__name__)
 _import_lock = threading.Lock()  # held only while litellm is imported, never around a wait
-_preloads: list[threading.Thread] = []  # the background import, once per process
-_preload_lock = threading.Lock()
 BACKOFF_MAX_S = 30.0
 MAX_COST_USD = 100.0  # likewise for the price of one request
 
 
 def import_litellm() -> ModuleType:
     """litellm, imported once (later calls wait for an import under way, as the background
-    one of :func:`start_import`, and then return at once)."""
+    one of :meth:`LiteLLMModel.warm_up`, and then return at once)."""
     with _import_lock:
         os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
         os.environ.setdefault("LITELLM_LOG", "ERROR")
@@ -68,24 +66,12 @@ def import_litellm() -> ModuleType:
         return litellm
 
 
-def start_import() -> None:
-    """Import litellm on a daemon thread now, so that the job's first request waits only for
-    what is left of the import (about 4 s) after the scene, the renderer and the store are set
-    up. Once per process. A failed import is not reported here: the first request imports
-    again and fails as it would have, with the error in the trial's record."""
-    with _preload_lock:
-        if _preloads:
-            return
-        thread = threading.Thread(target=_import_quietly, name="import-litellm", daemon=True)
-        _preloads.append(thread)
-    thread.start()
-
-
 def _import_quietly() -> None:
     try:
         import_litellm()
     except Exception as err:  # the first request imports again, and reports it
-        log.debug("importing litellm in the background failed: %s: %s", type(err).__name__, err)
+        log.debug("importing litellm ahead of the first request failed: %s: %s",
+                  type(err).__name__, err)  # fmt: skip
 
 
 class LiteLLMModel(ModelBase):
@@ -136,7 +122,15 @@ class LiteLLMModel(ModelBase):
                 f"model={self.id} needs an API key: set the environment variable {self.api_key_env} "
                 f"(or point model.api_base at a server that needs none)"
             )
-        start_import()  # ready: litellm imports while the job builds its scene and store
+
+    def warm_up(self) -> None:
+        """Import litellm now, on the job's thread. Not on a thread of its own beside the
+        job's set-up: two threads importing at once hand the interpreter lock back and forth
+        at every file read, and the first request came 2 s later that way (13.6 s against
+        11.4 s, alternating, ``bench/startup.py``). A failed import is not reported here: the
+        first request imports again and fails as it would have, with the error in the trial's
+        record."""
+        _import_quietly()
 
     def describe(self) -> dict[str, str]:
         return {"model_string": str(self.name), "endpoint": self.api_base or "provider default"}
