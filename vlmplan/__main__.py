@@ -24,7 +24,7 @@ register_configs()
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from vlmplan import estimate
+    from vlmplan import estimate, recorder
     from vlmplan.budget import EXIT_STATUS as BUDGET_EXIT
     from vlmplan.budget import BudgetReached
     from vlmplan.credentials import EnvFileError, install_log_redaction
@@ -42,6 +42,8 @@ def main(cfg: DictConfig) -> None:
     try:
         load_plugins(cfg.plugins)  # again in a launcher's worker: a fresh interpreter
         validate(cfg)
+        if not estimate.wanted(cfg):  # mlflow imports there while this job gets ready
+            recorder.start(cfg)
         if estimate.wanted(cfg):  # before any model is built: nothing is sent
             estimate.run_estimate(cfg)
             return

@@ -30,6 +30,9 @@ class TrackingConfig:
     experiment: str = "vlmplan"
     enabled: bool = True  # false: trial.json files only, no MLflow
     wait_s: float = 120.0  # the longest any wait on the store may take (retries included)
+    # who writes the records: auto (a process of their own for a job of `python -m vlmplan`,
+    # the job's process for a library call), process, or inline (vlmplan/recorder.py)
+    recorder: str = "auto"
 
 
 @dataclass
@@ -232,6 +235,10 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"metrics.corrections={cfg.metrics.corrections!r}; allowed: "
             + ", ".join(CORRECTION_MODES)
+        )
+    if cfg.tracking.recorder not in ("auto", "process", "inline"):
+        raise ConfigError(
+            f"tracking.recorder={cfg.tracking.recorder} must be auto, process or inline"
         )
     if not (math.isfinite(cfg.tracking.wait_s) and cfg.tracking.wait_s > 0):
         raise ConfigError(

@@ -137,8 +137,9 @@ LAYERS: tuple[Layer, ...] = (  # bottom up: a layer may import only layers liste
     ),
     Layer(
         "job",
-        "a job's MLflow runs, its output folder and the jobs running beside it",
-        modules=("vlmplan.tracking", "vlmplan.jobdir", "vlmplan.lanes"),
+        "a job's MLflow runs (and the recorder process that writes them), its output folder "
+        "and the jobs running beside it",
+        modules=("vlmplan.tracking", "vlmplan.recorder", "vlmplan.jobdir", "vlmplan.lanes"),
         may_import=("shared", "planners", "storage", "store", "scenario"),
     ),
     Layer(

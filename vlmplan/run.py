@@ -36,6 +36,7 @@ from vlmplan.trial_page import trial_page
 from vlmplan.uris import redact
 
 if TYPE_CHECKING:
+    from vlmplan.recorder import RemoteTracker
     from vlmplan.tracking import Tracker
 
 log = logging.getLogger(__name__)
@@ -161,12 +162,19 @@ def _run_scenario(
     warm_up(job.model)
     if not cfg.tracking.enabled:
         return _run_trials(job, None)
-    from vlmplan.store import from_store, resolve_uri
-    from vlmplan.tracking import Tracker, TrackingError
+    from vlmplan import recorder
+    from vlmplan.store import TrackingError, error_name, from_store, resolve_uri
 
     uri = resolve_uri(cfg.tracking.uri)
+    described = {**job.description(), **job.model.describe()}
     try:
-        tracker = Tracker(cfg, job.scenario, {**job.description(), **job.model.describe()})
+        tracker: Tracker | recorder.RemoteTracker
+        if recorder.wanted(cfg, recorder.started()):  # its own process (vlmplan/recorder.py)
+            tracker = recorder.RemoteTracker(cfg, job.scenario, described)
+        else:
+            from vlmplan.tracking import Tracker
+
+            tracker = Tracker(cfg, job.scenario, described)
         with tracker.lock():
             return _run_trials(job, tracker)
     except TrackingError:
@@ -175,7 +183,7 @@ def _run_scenario(
         if from_store(err):
             raise TrackingError(
                 f"the MLflow store at {redact(uri)} failed or did not answer within "
-                f"tracking.wait_s={cfg.tracking.wait_s:g} s: {type(err).__name__}: "
+                f"tracking.wait_s={cfg.tracking.wait_s:g} s: {error_name(err)}: "
                 f"{redact(str(err))[:300]}; the trials run so far are in {out_dir / 'trials'}"
             ) from err
         raise
@@ -189,7 +197,7 @@ def warm_up(model: PlannerModel) -> None:
         warm()
 
 
-def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
+def _run_trials(job: Job, tracker: Tracker | RemoteTracker | None) -> ScenarioResult:
     """Run the trials not yet recorded, then the scenario's metrics over all of its trials."""
     todo = _todo(job, tracker)
     trials = Trials(job, tracker, len(todo))
@@ -228,7 +236,7 @@ def _run_trials(job: Job, tracker: Tracker | None) -> ScenarioResult:
     return ScenarioResult(tuple(records), metrics, job.out_dir, uri, run_id)
 
 
-def _todo(job: Job, tracker: Tracker | None) -> list[int]:
+def _todo(job: Job, tracker: Tracker | RemoteTracker | None) -> list[int]:
     """The initial conditions to run: all of ``trials``, less those recorded (unless
     ``rerun``); with a tracker, orphaned runs are marked and the scenario run is opened."""
     cfg, name = job.cfg, job.scenario.label
@@ -284,7 +292,7 @@ class Trials:
     """A job's trials on ``trial_workers`` threads: one runner per thread, each trial's files
     written and recorded as it ends, and no new trial once one has failed the job."""
 
-    def __init__(self, job: Job, tracker: Tracker | None, todo: int) -> None:
+    def __init__(self, job: Job, tracker: Tracker | RemoteTracker | None, todo: int) -> None:
         self.job, self.tracker = job, tracker
         self.first_answers = FirstAnswers(job.cfg.cache.dir)
         self.view_cache = _view_cache(job)
@@ -424,7 +432,7 @@ class ResumeError(ValueError):
     """A resume that ``resume.strict`` refuses: the job stops (exit 2) before any trial."""
 
 
-def _check_code_versions(tracker: Tracker, name: str, strict: bool) -> None:
+def _check_code_versions(tracker: Tracker | RemoteTracker, name: str, strict: bool) -> None:
     """A scenario recorded by another code version is the same scenario (the key has no code
     version), but the mix is named: a warning, and with ``resume.strict`` a refusal."""
     others = tracker.other_code_versions()

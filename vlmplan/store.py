@@ -78,9 +78,29 @@ class TrackingError(RuntimeError):
     naming the store; the trial records already written stay on disk."""
 
 
+class RemoteError(RuntimeError):
+    """An error raised in the recorder process (``vlmplan.recorder``) whose class the job's
+    process does not import: its type's name, its message, and whether it came out of the
+    store."""
+
+    def __init__(self, type_name: str, message: str, store: bool) -> None:
+        super().__init__(message)
+        self.type_name, self.store = type_name, store
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self), (self.type_name, str(self), self.store))
+
+
+def error_name(err: BaseException) -> str:
+    """The name of an error's type (for a :class:`RemoteError`, the one raised remotely)."""
+    return err.type_name if isinstance(err, RemoteError) else type(err).__name__
+
+
 def from_store(err: BaseException) -> bool:
     """Whether an error came out of MLflow or its connection (a trial's own errors are caught
     in the trial)."""
+    if isinstance(err, RemoteError):
+        return err.store
     import requests
     import sqlalchemy.exc  # MLflow's alone here: the project's own SQLite files use sqlite3
     from mlflow.exceptions import MlflowException
@@ -105,7 +125,7 @@ def store_failure(uri: str, err: BaseException) -> str:
         return redact(str(err))
     return (
         f"the MLflow store at {redact(uri)} failed or did not answer: "
-        f"{type(err).__name__}: {redact(str(err))[:300]}"
+        f"{error_name(err)}: {redact(str(err))[:300]}"
     )
 
 

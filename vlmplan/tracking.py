@@ -165,9 +165,13 @@ class Tracker:
         cfg: DictConfig,
         scenario: Scenario,
         described: dict[str, Any],
+        pid: int | None = None,
     ) -> None:
         """``described``: the job's description (``run.Job.description``, with the model's
-        ``describe()``), of which the scenario run's params are made."""
+        ``describe()``), of which the scenario run's params are made. ``pid``: the job's
+        process, whose runs these are (this one's; the job's where a recorder process writes
+        for it, ``vlmplan.recorder``)."""
+        self.pid = os.getpid() if pid is None else int(pid)
         self.uri = resolve_uri(cfg.tracking.uri)
         register_uri_secrets(self.uri)
         check_store(self.uri, wait_s=cfg.tracking.wait_s)
@@ -195,7 +199,7 @@ class Tracker:
             MODEL_LABEL: scenario.model_label,
             PLANNER_LABEL: scenario.planner_label,
             PAIR: scenario.pair_key,
-            PID: str(os.getpid()),
+            PID: str(self.pid),
             HOST: socket.gethostname(),
             CODE_VERSION: code_version_label(),
         }
@@ -275,7 +279,7 @@ class Tracker:
         )
         killed = 0
         for run in runs:
-            if _process_alive(run.data.tags):
+            if _process_alive(run.data.tags, self.pid):
                 continue
             retrying(
                 "mark killed",
@@ -518,12 +522,13 @@ def _tag(key: str, value: str) -> Any:
     return RunTag(key, value)
 
 
-def _process_alive(tags: dict[str, str]) -> bool:
-    """Whether the process that wrote a run is still running on this machine."""
+def _process_alive(tags: dict[str, str], own_pid: int) -> bool:
+    """Whether the process that wrote a run is still running on this machine (``own_pid``:
+    the job's, which holds the scenario's lock)."""
     if tags.get(HOST) != socket.gethostname() or not tags.get(PID, "").isdigit():
         return False
     pid = int(tags[PID])
-    if pid == os.getpid():
+    if pid == own_pid:
         return False  # this process holds the lock: a run of its own left RUNNING is dead
     try:
         os.kill(pid, 0)

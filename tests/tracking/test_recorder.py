@@ -1,0 +1,181 @@
+"""The recorder process (``tracking.recorder``, vlmplan/recorder.py): a job's MLflow records
+written by a child process that imports mlflow on the other core. The records are the ones the
+job's own Tracker makes (with the job's process named in them), the job's process never imports
+mlflow, the child's errors and log lines reach the job, and a child that dies stops the job
+with a TrackingError instead of a hang."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from vlmplan import recorder
+from vlmplan.store import RemoteError, TrackingError, from_store
+
+ROOT = Path(__file__).resolve().parents[2]
+SKIPPED_TAGS = {"vlmplan.pid", "vlmplan.parent_run", "mlflow.parentRunId"}  # ids and the pid
+
+
+def _runs(uri: str, experiment: str) -> dict[str, dict]:
+    """Each run of the experiment by its name: tags (less ids and the pid), params, metrics
+    (less times), artifact names."""
+    from mlflow.tracking import MlflowClient
+
+    from vlmplan.store import search_all_runs
+
+    client = MlflowClient(uri)
+    found = client.get_experiment_by_name(experiment)
+    assert found is not None
+    runs = {}
+    for run in search_all_runs(client, found.experiment_id, ""):
+        tags = {k: v for k, v in run.data.tags.items() if k not in SKIPPED_TAGS}
+        artifacts = sorted(a.path for a in client.list_artifacts(run.info.run_id))
+        runs[run.info.run_name] = {
+            "status": run.info.status,
+            "tags": tags,
+            "params": run.data.params,
+            "metrics": run.data.metrics,
+            "artifacts": artifacts,
+            "pid": run.data.tags.get("vlmplan.pid"),
+        }
+    return runs
+
+
+def test_records_through_the_recorder_are_the_jobs_own(make_cfg, tmp_path):
+    from vlmplan.run import run_scenario
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    for mode in ("inline", "process"):
+        cfg = make_cfg(
+            "model=oracle", "planner=cl_short", "trials=2", f"tracking.recorder={mode}",
+            f"tracking.experiment={mode}", f"cache.dir={tmp_path / mode}-cache",
+        )  # fmt: skip
+        result = run_scenario(cfg, tmp_path / mode)
+        assert len(result.records) == 2 and result.scenario_run_id
+    inline, remote = _runs(uri, "inline"), _runs(uri, "process")
+    assert sorted(inline) == sorted(remote) and len(remote) == 3  # the scenario, two trials
+    for name, run in remote.items():
+        assert run["pid"] == str(os.getpid())  # the job's process, not the recorder's
+        for part in ("status", "tags", "params", "artifacts"):
+            assert run[part] == inline[name][part], (name, part)
+        assert set(run["metrics"]) == set(inline[name]["metrics"])
+
+
+def test_a_job_of_the_command_never_imports_mlflow_itself(tmp_path):
+    """``auto``: a job of ``python -m vlmplan`` records through the recorder, and its own
+    process never imports mlflow (what it cost the job: 3 to 5 s; SQLAlchemy's URL parser,
+    0.2 s, reads a SQLite URI for the locks)."""
+    script = tmp_path / "job.py"
+    script.write_text(
+        textwrap.dedent(
+            f"""
+            import atexit, json, sys
+            sys.argv = ["vlmplan", "env=cube_easy", "model=oracle", "planner=ol", "trials=1",
+                        "tracking.uri=sqlite:///{tmp_path / "mlflow.db"}",
+                        "cache.dir={tmp_path / "cache"}", "hydra.run.dir={tmp_path / "out"}"]
+            def report():
+                names = [m for m in sys.modules if m.split(".")[0] == "mlflow"]
+                print("IMPORTED " + json.dumps(names))
+            atexit.register(report)
+            import runpy
+            runpy.run_module("vlmplan", run_name="__main__")  # python -m vlmplan
+            """
+        )
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    (line,) = [x for x in done.stdout.splitlines() if x.startswith("IMPORTED ")]
+    assert json.loads(line.removeprefix("IMPORTED ")) == []
+    assert "scenario run" in done.stdout  # recorded, in the store
+    runs = _runs(f"sqlite:///{tmp_path / 'mlflow.db'}", "vlmplan")
+    assert sorted(r["status"] for r in runs.values()) == ["FINISHED", "FINISHED"]
+
+
+def test_inline_and_a_budget_record_in_the_jobs_process(make_cfg):
+    assert recorder.wanted(make_cfg("tracking.recorder=process"), started_here=False)
+    assert recorder.wanted(make_cfg(), started_here=True)  # auto, in the command's process
+    assert not recorder.wanted(make_cfg(), started_here=False)  # auto, a library call
+    assert not recorder.wanted(make_cfg("tracking.recorder=inline"), started_here=True)
+    assert not recorder.wanted(make_cfg("tracking.recorder=process", "budget.usd=1"), True)
+    assert not recorder.wanted(make_cfg("tracking.enabled=false"), started_here=True)
+
+
+def test_a_store_failure_in_the_recorder_stops_the_job_as_inline(make_cfg, tmp_path):
+    """A store that is a folder: the same TrackingError either way."""
+    from vlmplan.run import run_scenario
+
+    (tmp_path / "folder.db").mkdir()
+    messages = {}
+    for mode in ("inline", "process"):
+        cfg = make_cfg(
+            "model=oracle", "planner=ol", "trials=1", f"tracking.recorder={mode}",
+            f"tracking.uri=sqlite:///{tmp_path / 'folder.db'}",
+        )  # fmt: skip
+        with pytest.raises(TrackingError) as caught:
+            run_scenario(cfg, tmp_path / mode)
+        messages[mode] = str(caught.value)
+    assert messages["process"] == messages["inline"]
+
+
+def test_an_error_the_job_cannot_import_comes_as_a_remote_error_that_says_whence():
+    import sqlalchemy.exc
+
+    err = recorder._portable(sqlalchemy.exc.OperationalError("SELECT", {}, Exception("locked")))
+    assert isinstance(err, RemoteError) and err.type_name == "OperationalError"
+    assert from_store(err) and "locked" in str(err)
+    assert not from_store(recorder._portable(ValueError("x")))  # Python's: itself
+    assert type(recorder._portable(ValueError("x"))) is ValueError
+    assert type(recorder._portable(TrackingError("gone"))) is TrackingError
+
+
+def test_the_childs_log_records_reach_the_jobs_loggers(caplog):
+    collect = recorder._Collect()
+    child = logging.getLogger("vlmplan.tracking.child-test")
+    child.addHandler(collect)
+    try:
+        child.warning("store busy, retrying in %d s", 3)
+    finally:
+        child.removeHandler(collect)
+    caplog.clear()  # the line as the child logged it: what follows is the job's
+    with caplog.at_level(logging.INFO):
+        recorder._emit(collect.take())
+    assert [(r.name, r.levelname, r.getMessage()) for r in caplog.records] == [
+        ("vlmplan.tracking.child-test", "WARNING", "store busy, retrying in 3 s")
+    ]
+    assert collect.take() == []
+
+
+def test_a_recorder_that_dies_stops_the_job_with_a_tracking_error():
+    child = recorder.Recorder()
+    try:
+        child.process.kill()
+        child.process.wait(timeout=30)
+        with pytest.raises(TrackingError, match="recorder process"):
+            child.call("tracker", 0, "flush", ())
+        with pytest.raises(TrackingError, match="cannot be used"):
+            child.call("tracker", 0, "flush", ())
+    finally:
+        child.close()
+
+
+def test_an_answer_to_an_interrupted_call_is_skipped():
+    """A call interrupted (Ctrl-C) after its message went leaves its answer in the pipe: the
+    next call reads past it to its own."""
+    child = recorder.Recorder()
+    try:
+        child.sequence += 1  # as if call number 1 was sent and its answer never read
+        recorder._send(child.process.stdin, (child.sequence, "tracker", (1, "flush", ())))
+        with pytest.raises(KeyError, match="^2$"):  # call 2's own answer: no tracker 2 in the child
+            child.call("tracker", 2, "flush", ())
+    finally:
+        child.close()

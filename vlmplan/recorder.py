@@ -1,0 +1,362 @@
+"""A job's MLflow records written by a process of their own (``tracking.recorder``).
+
+Importing mlflow and opening its store take 3 to 4 s of the interpreter (``import mlflow``
+alone 2.4 to 2.8 s here), which a job's own thread would otherwise spend before its first
+trial, and a trial thread's records hold the interpreter lock while SQLAlchemy writes them.
+The recorder is a child process, started as soon as the job's config is checked
+(:func:`start`), that imports mlflow on the other core while the job builds its model, scene
+and renderer. The job then talks to it through a :class:`RemoteTracker`, which has the
+:class:`vlmplan.tracking.Tracker` methods a job calls: each call is sent to the child, which
+runs it on a ``Tracker`` of its own and answers. The records are the same as a job's own
+``Tracker`` makes (the runs' ``vlmplan.pid`` names the job's process, not the child).
+
+- One child per process, reused by the later jobs of a launcher's worker (as a ``Tracker``'s
+  store and experiment are set up once per process).
+- The scenario's lock is taken by the job (:meth:`RemoteTracker.lock`), as with a ``Tracker``.
+- The child's log records are handed to the job's loggers (its log file and console).
+- An error of the child's that pickles as itself is raised as itself (:class:`TrackingError`
+  among them); any other as :class:`RemoteError`, with its type's name, its message and whether
+  it came out of the store (:func:`vlmplan.store.from_store`).
+- The child ignores Ctrl-C (the job handles it and marks the scenario run FAILED through
+  it). When the job's process ends, or dies, the child reads the end of its input and exits
+  at once: records the job had not flushed are not written, as they would not be by a job
+  killed with its own ``Tracker``.
+
+``tracking.recorder=auto`` (the default) uses it for a job started by ``python -m vlmplan``
+(and its launchers' workers); a job run as a library call (``vlmplan.run.run_scenario``)
+records in its own process. With ``budget.usd`` set, records are written in the job's
+process (the budget's gate reads the store there). ``inline`` never uses it; ``process``
+also for library calls.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import logging
+import os
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+import threading
+from collections.abc import Iterable
+from pathlib import Path
+from typing import IO, Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from vlmplan.locks import scenario_lock
+from vlmplan.scenario import Scenario
+from vlmplan.store import RemoteError, TrackingError
+from vlmplan.uris import register_uri_secrets, resolve_uri
+
+log = logging.getLogger(__name__)
+MODES = ("auto", "process", "inline")
+_HEADER = struct.Struct("!Q")
+
+
+def _send(stream: IO[bytes], message: Any) -> None:
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_HEADER.pack(len(data)) + data)
+    stream.flush()
+
+
+def _receive(stream: IO[bytes]) -> Any:
+    """The next message, or None at the end of the stream."""
+    header = stream.read(_HEADER.size)
+    if len(header) < _HEADER.size:
+        return None
+    (size,) = _HEADER.unpack(header)
+    data = stream.read(size)
+    if len(data) < size:
+        return None
+    return pickle.loads(data)
+
+
+class Recorder:
+    """The child process and the calls to it, one at a time (the trial threads share it)."""
+
+    def __init__(self) -> None:
+        package_root = str(Path(__file__).resolve().parents[1])
+        path = os.environ.get("PYTHONPATH")
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (package_root, path) if p))
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "vlmplan.recorder"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+        )
+        self.lock = threading.Lock()
+        self.sequence = 0
+        self.broken: str | None = None  # why no further call can be made
+
+    def call(self, method: str, *args: Any) -> Any:
+        """Run ``method`` in the child and return its answer (or raise its error)."""
+        with self.lock:
+            if self.broken is not None:
+                raise TrackingError(f"the MLflow recorder process cannot be used: {self.broken}")
+            self.sequence += 1
+            mine = self.sequence
+            try:
+                assert self.process.stdin is not None and self.process.stdout is not None
+                _send(self.process.stdin, (mine, method, args))
+                while True:
+                    answer = _receive(self.process.stdout)
+                    if answer is None:
+                        code = self.process.poll()
+                        self.broken = f"it ended (exit {code})"
+                        raise TrackingError(
+                            f"the MLflow recorder process ended (exit {code}) during {method}"
+                        )
+                    sequence, ok, value, records = answer
+                    _emit(records)
+                    if sequence == mine:  # an answer to a call interrupted before it came
+                        break  # is skipped
+            except (BrokenPipeError, OSError) as err:
+                self.broken = f"{type(err).__name__}: {err}"
+                raise TrackingError(f"the MLflow recorder process cannot be used: {err}") from err
+            except BaseException:  # Ctrl-C while the message was sent: the stream is not sound
+                self.broken = f"a call ({method}) was interrupted"
+                raise
+        if not ok:
+            raise value
+        return value
+
+    def close(self) -> None:
+        """End the child: its input closed, it exits."""
+        with contextlib.suppress(OSError, ValueError):
+            if self.process.stdin is not None:
+                self.process.stdin.close()
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+_recorder: Recorder | None = None
+_recorder_lock = threading.Lock()
+
+
+def wanted(cfg: DictConfig, started_here: bool) -> bool:
+    """Whether a job of ``cfg`` records through the recorder process: ``process``, or
+    ``auto`` where the command started one (:func:`start`); never with ``budget.usd``."""
+    mode = str(cfg.tracking.get("recorder", "auto"))
+    if not cfg.tracking.enabled or cfg.budget.usd is not None or mode == "inline":
+        return False
+    return mode == "process" or started_here
+
+
+def start(cfg: DictConfig) -> None:
+    """Start the recorder process now, if a job of ``cfg`` uses one (the command's; see
+    :func:`wanted`): mlflow imports there while the job gets ready."""
+    if wanted(cfg, started_here=True):
+        recorder()
+
+
+def started() -> bool:
+    """Whether this process started a recorder (a job of ``python -m vlmplan``)."""
+    return _recorder is not None
+
+
+def recorder() -> Recorder:
+    """This process's recorder, started on first use."""
+    global _recorder
+    with _recorder_lock:
+        if _recorder is None or _recorder.broken is not None:
+            if _recorder is not None:
+                _recorder.close()
+            _recorder = Recorder()
+            atexit.register(_recorder.close)
+        return _recorder
+
+
+class RemoteTracker:
+    """A job's :class:`vlmplan.tracking.Tracker`, in the recorder process."""
+
+    def __init__(self, cfg: DictConfig, scenario: Scenario, described: dict[str, Any]) -> None:
+        self.uri = resolve_uri(cfg.tracking.uri)
+        register_uri_secrets(self.uri)
+        self.experiment = str(cfg.tracking.experiment)
+        self.scenario = scenario
+        self.scenario_run_id: str | None = None
+        self._recorder = recorder()
+        # resolved here: the child has no Hydra config for ${hydra:...}, and no other folder
+        config = OmegaConf.to_container(cfg, resolve=True)
+        setting = {"cwd": os.getcwd(), "environ": dict(os.environ), "pid": os.getpid()}
+        opened = self._recorder.call("open", config, scenario, described, setting)
+        self._id: int = opened["id"]
+        self.code_version: str = opened["code_version"]
+
+    def _call(self, method: str, *args: Any) -> Any:
+        return self._recorder.call("tracker", self._id, method, args)
+
+    def lock(self) -> contextlib.AbstractContextManager[None]:
+        """Held by the job while it runs the scenario (:func:`vlmplan.store.scenario_lock`)."""
+        return scenario_lock(self.uri, self.experiment, self.scenario.key, self.scenario.label)
+
+    def mark_orphans_killed(self) -> int:
+        return int(self._call("mark_orphans_killed"))
+
+    def other_code_versions(self) -> list[str]:
+        return list(self._call("other_code_versions"))
+
+    def done_trials(self) -> set[int]:
+        return set(self._call("done_trials"))
+
+    def resume_or_start_scenario(self, rerun: bool) -> str:
+        self.scenario_run_id = str(self._call("resume_or_start_scenario", rerun))
+        return self.scenario_run_id
+
+    def log_trial(self, record: Any, files: Iterable[Path]) -> None:
+        """Handed to the child's writer thread: the call returns before the trial is written."""
+        self._call("log_trial", record, tuple(files))
+
+    def flush(self) -> None:
+        self._call("flush")
+
+    def scenario_outcomes(self) -> list[Any]:
+        return list(self._call("scenario_outcomes"))
+
+    def finish_scenario(self, metrics: Any) -> None:
+        self._call("finish_scenario", metrics)
+
+    def fail_scenario(self) -> None:
+        """As :meth:`Tracker.fail_scenario`; nothing when the recorder cannot be reached (the
+        scenario run is then left RUNNING, and the next job marks it KILLED)."""
+        try:
+            self._call("fail_scenario")
+        except TrackingError as err:
+            log.debug("scenario run not marked failed: %s", err)
+
+    def close(self) -> None:
+        """The child's tracker of this job ends (its writer's records written)."""
+        try:
+            self._call("close")
+        except TrackingError as err:
+            log.debug("recorder: %s", err)
+
+
+# -- the child process ---------------------------------------------------------------------------
+def _emit(records: list[dict[str, Any]]) -> None:
+    """The child's log records, through the job's loggers."""
+    for fields in records:
+        record = logging.makeLogRecord(fields)
+        logger = logging.getLogger(record.name)
+        if logger.isEnabledFor(record.levelno):
+            logger.handle(record)
+
+
+class _Collect(logging.Handler):
+    """The child's log records, kept until the next answer carries them to the job."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[dict[str, Any]] = []
+        self.guard = threading.Lock()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        fields = dict(record.__dict__, msg=record.getMessage(), args=None, exc_info=None)
+        fields["exc_text"] = None
+        fields = {k: v for k, v in fields.items() if _plain(v)}
+        with self.guard:
+            self.records.append(fields)
+
+    def take(self) -> list[dict[str, Any]]:
+        with self.guard:
+            records, self.records = self.records, []
+        return records
+
+
+def _plain(value: Any) -> bool:
+    return value is None or isinstance(value, (str, int, float, bool))
+
+
+def _portable(err: BaseException) -> BaseException:
+    """``err`` as the job can raise it: itself where it pickles and its class imports without
+    mlflow (vlmplan's own errors, Python's), else a :class:`RemoteError` that names it."""
+    from vlmplan.store import from_store
+
+    module = type(err).__module__
+    if module == "builtins" or module.startswith("vlmplan."):
+        try:
+            if type(pickle.loads(pickle.dumps(err))) is type(err):
+                return err
+        except Exception:
+            pass
+    return RemoteError(type(err).__name__, str(err), store=from_store(err))
+
+
+def _open(config: dict[str, Any], scenario: Scenario, described: dict[str, Any],
+          setting: dict[str, Any]) -> Any:  # fmt: skip
+    """The child's Tracker for one job, with the job's folder, environment and plug-ins."""
+    from vlmplan import plugins
+    from vlmplan.tracking import Tracker
+
+    os.chdir(setting["cwd"])
+    os.environ.clear()
+    os.environ.update(setting["environ"])
+    cfg = OmegaConf.create(config)
+    plugins.load(cfg.get("plugins") or ())
+    return Tracker(cfg, scenario, described, pid=setting["pid"])
+
+
+def _import_mlflow() -> None:
+    """What this process is for, from its start: mlflow's client, its entities and its SQL
+    store (a tracking server's jobs do not use the last; it is imported on this process's
+    core, not the job's)."""
+    import mlflow.entities  # noqa: F401
+    import mlflow.tracking  # noqa: F401
+
+    import vlmplan.tracking  # noqa: F401
+
+    with contextlib.suppress(ImportError):
+        import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+
+
+def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
+    """Answer the job's calls until its end of the pipe closes."""
+    trackers: dict[int, Any] = {}
+    closed: set[int] = set()  # trackers whose job has ended: let go at the next job's open
+    collect = _Collect()
+    root = logging.getLogger()
+    root.handlers[:] = [collect]
+    root.setLevel(logging.INFO)
+    _import_mlflow()
+
+    while True:
+        message = _receive(inbox)
+        if message is None:
+            os._exit(0)  # the job's process ended: nothing more is written for it
+        sequence, method, args = message
+        try:
+            if method == "open":
+                for key in closed:
+                    trackers.pop(key, None)
+                closed.clear()
+                tracker = _open(*args)
+                trackers[id(tracker)] = tracker
+                value: Any = {"id": id(tracker), "code_version": tracker.code_version}
+            else:
+                key, name, call_args = args
+                value = getattr(trackers[key], name)(*call_args)
+                if name in ("finish_scenario", "fail_scenario"):
+                    closed.add(key)
+            ok = True
+        except BaseException as err:
+            value, ok = _portable(err), False
+        if isinstance(value, set):
+            value = sorted(value)
+        _send(outbox, (sequence, ok, value, collect.take()))
+
+
+def main() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the job handles Ctrl-C, and tells this one
+    outbox = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # a stray print cannot break the stream
+    serve(sys.stdin.buffer, outbox)
+
+
+if __name__ == "__main__":
+    main()
