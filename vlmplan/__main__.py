@@ -42,15 +42,16 @@ def main(cfg: DictConfig) -> None:
     try:
         load_plugins(cfg.plugins)  # again in a launcher's worker: a fresh interpreter
         validate(cfg)
-        if not estimate.wanted(cfg):  # mlflow imports there while this job gets ready
-            recorder.start(cfg)
         if estimate.wanted(cfg):  # before any model is built: nothing is sent
+            recorder.let_go()  # one recorder.early started: nothing is recorded
             estimate.run_estimate(cfg)
             return
+        recorder.start(cfg)  # mlflow imports there while this job gets ready
         model = prepare_model(cfg)
         renders = model.takes_images or cfg.record.video
         if renders or (cfg.record.images and cfg.record.scene_views):
             probe_renderer(get_task(cfg.env.id), cfg.render.width, cfg.render.height)
+        recorder.prepare(cfg)  # nothing found wrong: the store is opened while the scene builds
     except (ConfigError, ModelConfigError, EnvFileError, RendererError, PluginError) as err:
         log.error("bad configuration: %s", err)
         sys.exit(2)
@@ -117,11 +118,12 @@ def cli() -> None:
     """``python -m vlmplan``: credentials in a ``tracking.uri=`` override go to MLflow's own
     variables before Hydra writes the overrides into its files, and the plug-ins are imported
     before Hydra composes the config (``vlmplan/plugins.py``)."""
-    from vlmplan import plugins
+    from vlmplan import plugins, recorder
     from vlmplan.uris import take_credentials
 
     refuse_key_overrides(sys.argv[1:])
     sys.argv[1:] = estimate_overrides(take_credentials(sys.argv[1:]))
+    recorder.early(sys.argv[1:])  # mlflow imports there while Hydra composes
     try:  # before Hydra composes: what a plug-in registers is usable in this command
         plugins.load(plugins.from_argv(sys.argv[1:]))
     except plugins.PluginError as err:

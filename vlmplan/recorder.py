@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import itertools
 import logging
 import os
 import pickle
@@ -101,7 +102,7 @@ class Recorder:
             mine = self.sequence
             try:
                 assert self.process.stdin is not None and self.process.stdout is not None
-                _send(self.process.stdin, (mine, method, args))
+                _send(self.process.stdin, (mine, method, args, False))
                 while True:
                     answer = _receive(self.process.stdout)
                     if answer is None:
@@ -124,6 +125,19 @@ class Recorder:
             raise value
         return value
 
+    def post(self, method: str, *args: Any) -> None:
+        """Send a call without waiting for its answer (the next :meth:`call` reads past it;
+        an error it raised is raised again by the call that needs what it did)."""
+        with self.lock:
+            if self.broken is not None:
+                return
+            self.sequence += 1
+            try:
+                assert self.process.stdin is not None
+                _send(self.process.stdin, (self.sequence, method, args, True))
+            except (BrokenPipeError, OSError) as err:
+                self.broken = f"{type(err).__name__}: {err}"
+
     def close(self) -> None:
         """End the child: its input closed, it exits."""
         with contextlib.suppress(OSError, ValueError):
@@ -137,27 +151,74 @@ class Recorder:
 
 _recorder: Recorder | None = None
 _recorder_lock = threading.Lock()
+_ids = itertools.count(1)  # the jobs' trackers in the child, by this process's numbers
+_command = False  # this process runs a job of `python -m vlmplan`: auto means the recorder
+SINGLE_JOB_REFUSES = ("-m", "--multirun", "--cfg", "-c", "--help", "-h", "--hydra-help",
+                      "--info", "-i", "--shell-completion", "-sc")  # fmt: skip
+ARGV_OFF = ("tracking.enabled=false", "tracking.recorder=inline", "estimate.enabled=true",
+            "estimate.out=", "budget.usd=")  # fmt: skip
 
 
 def wanted(cfg: DictConfig, started_here: bool) -> bool:
     """Whether a job of ``cfg`` records through the recorder process: ``process``, or
-    ``auto`` where the command started one (:func:`start`); never with ``budget.usd``."""
+    ``auto`` in a job of the command (:func:`start`); never with ``budget.usd``."""
     mode = str(cfg.tracking.get("recorder", "auto"))
     if not cfg.tracking.enabled or cfg.budget.usd is not None or mode == "inline":
         return False
     return mode == "process" or started_here
 
 
+def early(argv: list[str]) -> None:
+    """Start the recorder before Hydra composes the config, for a command that runs one job
+    here whose overrides keep its records on (about a second before :func:`start` could):
+    :func:`start` lets it go if the composed config wants none. A sweep's jobs start their
+    own (its launcher's workers run them; the basic launcher's process starts one at its
+    first job)."""
+    lowered = [a.lower().lstrip("+~") for a in argv]
+    if any(a in SINGLE_JOB_REFUSES for a in lowered):
+        return
+    if any(a.startswith(ARGV_OFF) and not a.endswith(("=null", "=none")) for a in lowered):
+        return
+    recorder()
+
+
 def start(cfg: DictConfig) -> None:
-    """Start the recorder process now, if a job of ``cfg`` uses one (the command's; see
-    :func:`wanted`): mlflow imports there while the job gets ready."""
+    """A job of the command, its config checked: this process's recorder started (or kept, if
+    :func:`early` started it) if a job of ``cfg`` records through one, else let go."""
+    global _command
+    _command = True
     if wanted(cfg, started_here=True):
         recorder()
+    else:
+        let_go()
+
+
+def prepare(cfg: DictConfig) -> None:
+    """The job's store checked and opened, and its experiment set up, by the recorder ahead of
+    the job's first call (while the job builds its scene): once nothing in the job's config or
+    its model's can stop it before its trials, so a refused command leaves no store made."""
+    if _recorder is None or not wanted(cfg, started_here=_command):
+        return
+    uri = resolve_uri(cfg.tracking.uri)
+    plugins = list(cfg.get("plugins") or ())
+    _recorder.post("prepare", _setting(), uri, str(cfg.tracking.experiment),
+                   float(cfg.tracking.wait_s), plugins)  # fmt: skip
+
+
+def let_go() -> None:
+    """End this process's recorder, if it has one (a command that turned out to record
+    nothing: an estimate, tracking off)."""
+    global _recorder
+    with _recorder_lock:
+        if _recorder is not None:
+            _recorder.close()
+            _recorder = None
 
 
 def started() -> bool:
-    """Whether this process started a recorder (a job of ``python -m vlmplan``)."""
-    return _recorder is not None
+    """Whether this process runs the command's jobs (:func:`start` was called): ``auto`` then
+    means the recorder. A library call's process keeps its own records."""
+    return _command
 
 
 def recorder() -> Recorder:
@@ -172,6 +233,12 @@ def recorder() -> Recorder:
         return _recorder
 
 
+def _setting() -> dict[str, Any]:
+    """What the child takes from the job's process for each job: its folder, environment
+    and process id."""
+    return {"cwd": os.getcwd(), "environ": dict(os.environ), "pid": os.getpid()}
+
+
 class RemoteTracker:
     """A job's :class:`vlmplan.tracking.Tracker`, in the recorder process."""
 
@@ -180,17 +247,43 @@ class RemoteTracker:
         register_uri_secrets(self.uri)
         self.experiment = str(cfg.tracking.experiment)
         self.scenario = scenario
-        self.scenario_run_id: str | None = None
         self._recorder = recorder()
+        self._run_id: str | None = None
         # resolved here: the child has no Hydra config for ${hydra:...}, and no other folder
         config = OmegaConf.to_container(cfg, resolve=True)
-        setting = {"cwd": os.getcwd(), "environ": dict(os.environ), "pid": os.getpid()}
-        opened = self._recorder.call("open", config, scenario, described, setting)
-        self._id: int = opened["id"]
-        self.code_version: str = opened["code_version"]
+        self._id = next(_ids)
+        # sent, not waited for: the child opens the store while the job goes on; an error it
+        # met is raised by the first call that waits
+        self._recorder.post("open", self._id, config, scenario, described, _setting())
 
     def _call(self, method: str, *args: Any) -> Any:
         return self._recorder.call("tracker", self._id, method, args)
+
+    @property
+    def code_version(self) -> str:
+        return str(self._call("code_version"))
+
+    @property
+    def scenario_run_id(self) -> str | None:
+        if self._run_id is None:
+            found = self._call("scenario_run_id")
+            self._run_id = None if found is None else str(found)
+        return self._run_id
+
+    def begin_unasked(self, rerun: bool) -> bool:
+        """Start the scenario run without waiting for the store, where nothing can be
+        recorded under the scenario's key (:func:`vlmplan.store.scenario_unrecorded`, read
+        with the scenario's lock held, so no other job adds one): no trial to skip, no run
+        left RUNNING, no other code version. True if so; the scenario run is then started by
+        the child when it is ready, and the trials run meanwhile. Only for a model whose
+        queries cost nothing (``queries_free``: none is paid for before the store is known to
+        work); the job asks (:func:`vlmplan.run._todo`)."""
+        from vlmplan.store import scenario_unrecorded
+
+        if not scenario_unrecorded(self.uri, self.scenario.key):
+            return False
+        self._recorder.post("tracker", self._id, "resume_or_start_scenario", (rerun,))
+        return True
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held by the job while it runs the scenario (:func:`vlmplan.store.scenario_lock`)."""
@@ -206,8 +299,8 @@ class RemoteTracker:
         return set(self._call("done_trials"))
 
     def resume_or_start_scenario(self, rerun: bool) -> str:
-        self.scenario_run_id = str(self._call("resume_or_start_scenario", rerun))
-        return self.scenario_run_id
+        self._run_id = str(self._call("resume_or_start_scenario", rerun))
+        return self._run_id
 
     def log_trial(self, record: Any, files: Iterable[Path]) -> None:
         """Handed to the child's writer thread: the call returns before the trial is written."""
@@ -227,14 +320,14 @@ class RemoteTracker:
         scenario run is then left RUNNING, and the next job marks it KILLED)."""
         try:
             self._call("fail_scenario")
-        except TrackingError as err:
+        except Exception as err:  # the job's own error is the one raised
             log.debug("scenario run not marked failed: %s", err)
 
     def close(self) -> None:
         """The child's tracker of this job ends (its writer's records written)."""
         try:
             self._call("close")
-        except TrackingError as err:
+        except Exception as err:  # the job's own error is the one raised
             log.debug("recorder: %s", err)
 
 
@@ -288,17 +381,36 @@ def _portable(err: BaseException) -> BaseException:
     return RemoteError(type(err).__name__, str(err), store=from_store(err))
 
 
-def _open(config: dict[str, Any], scenario: Scenario, described: dict[str, Any],
-          setting: dict[str, Any]) -> Any:  # fmt: skip
-    """The child's Tracker for one job, with the job's folder, environment and plug-ins."""
+def _take(setting: dict[str, Any], plugin_names: Iterable[str]) -> None:
+    """The job's folder, environment and plug-ins, in this process."""
     from vlmplan import plugins
-    from vlmplan.tracking import Tracker
 
     os.chdir(setting["cwd"])
     os.environ.clear()
     os.environ.update(setting["environ"])
+    plugins.load(plugin_names)
+
+
+def _prepare(setting: dict[str, Any], uri: str, experiment: str, wait_s: float,
+             plugin_names: list[str]) -> None:  # fmt: skip
+    """The job's store checked and opened and its experiment set up, while the job gets
+    ready: its :class:`Tracker` then finds them done (``tracking.open_experiment``)."""
+    from vlmplan.store import check_store
+    from vlmplan.tracking import open_experiment
+
+    _take(setting, plugin_names)
+    register_uri_secrets(uri)
+    check_store(uri, wait_s=wait_s)
+    open_experiment(uri, experiment)
+
+
+def _open(config: dict[str, Any], scenario: Scenario, described: dict[str, Any],
+          setting: dict[str, Any]) -> Any:  # fmt: skip
+    """The child's Tracker for one job, with the job's folder, environment and plug-ins."""
+    from vlmplan.tracking import Tracker
+
     cfg = OmegaConf.create(config)
-    plugins.load(cfg.get("plugins") or ())
+    _take(setting, cfg.get("plugins") or ())
     return Tracker(cfg, scenario, described, pid=setting["pid"])
 
 
@@ -318,7 +430,9 @@ def _import_mlflow() -> None:
 def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
     """Answer the job's calls until its end of the pipe closes."""
     trackers: dict[int, Any] = {}
+    failed: dict[int, BaseException] = {}  # a job whose tracker could not be made: why
     closed: set[int] = set()  # trackers whose job has ended: let go at the next job's open
+    unprepared: BaseException | None = None  # why the next job's store could not be set up
     collect = _Collect()
     root = logging.getLogger()
     root.handlers[:] = [collect]
@@ -329,18 +443,42 @@ def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
         message = _receive(inbox)
         if message is None:
             os._exit(0)  # the job's process ended: nothing more is written for it
-        sequence, method, args = message
+        sequence, method, args, posted = message  # posted: nobody reads this answer
+        value: Any = None
         try:
-            if method == "open":
+            if method == "prepare":
+                try:
+                    _prepare(*args)
+                except BaseException as err:
+                    unprepared = _portable(err)
+                    raise
+            elif method == "open":
                 for key in closed:
                     trackers.pop(key, None)
+                    failed.pop(key, None)
                 closed.clear()
-                tracker = _open(*args)
-                trackers[id(tracker)] = tracker
-                value: Any = {"id": id(tracker), "code_version": tracker.code_version}
+                key = args[0]
+                try:
+                    if unprepared is not None:  # what its Tracker would meet again, after
+                        raise unprepared  # as long a wait for the store
+                    trackers[key] = _open(*args[1:])
+                except BaseException as err:
+                    failed[key] = _portable(err)
+                    raise
+                finally:
+                    unprepared = None
             else:
                 key, name, call_args = args
-                value = getattr(trackers[key], name)(*call_args)
+                if key in failed:
+                    closed.add(key)
+                    raise failed[key]
+                try:
+                    attribute = getattr(trackers[key], name)
+                    value = attribute(*call_args) if callable(attribute) else attribute
+                except BaseException as err:
+                    if posted:  # the job's next call that waits raises it
+                        failed[key] = _portable(err)
+                    raise
                 if name in ("finish_scenario", "fail_scenario"):
                     closed.add(key)
             ok = True

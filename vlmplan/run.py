@@ -243,6 +243,11 @@ def _todo(job: Job, tracker: Tracker | RemoteTracker | None) -> list[int]:
     todo = list(range(cfg.trials))
     if tracker is None:
         return todo
+    from vlmplan.recorder import RemoteTracker
+
+    free = bool(getattr(job.model, "queries_free", False))  # a model's query paid for: wait
+    if free and isinstance(tracker, RemoteTracker) and tracker.begin_unasked(cfg.rerun):
+        return todo  # nothing recorded under the key: the trials need not wait for the store
     killed = tracker.mark_orphans_killed()
     if killed:
         log.warning(

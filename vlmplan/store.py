@@ -158,6 +158,27 @@ def sqlite_tables(path: Path, timeout_s: float = 1.0) -> set[str] | None:
     return {str(name) for (name,) in rows}
 
 
+def scenario_unrecorded(uri: str, key: str, timeout_s: float = 0.2) -> bool:
+    """True only where it is certain, without MLflow, that no run of the store at ``uri``
+    carries the scenario ``key``: a SQLite file not there yet, or one whose ``tags`` table
+    (MLflow's schema) holds no such tag, read only. False where a run may (a server's store, a
+    file locked by a writer, without MLflow's tables, or unreadable): MLflow is asked then."""
+    path = sqlite_path(uri)
+    if path is None:
+        return False
+    if not path.exists():
+        return not path.is_symlink()  # a link to nowhere: MLflow says what it makes of it
+    try:
+        uri_ro = f"{path.resolve().as_uri()}?mode=ro"
+        with contextlib.closing(sqlite3.connect(uri_ro, uri=True, timeout=timeout_s)) as db:
+            row = db.execute(
+                "select 1 from tags where key = ? and value = ? limit 1", (SCENARIO, key)
+            ).fetchone()
+    except sqlite3.Error:
+        return False
+    return row is None
+
+
 def foreign_tables(path: Path) -> str | None:
     """Another program's tables in the SQLite file ``path`` (none of them MLflow's), named; None
     for an MLflow store, an empty file, or one that cannot be read now."""

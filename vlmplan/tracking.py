@@ -210,22 +210,7 @@ class Tracker:
         self._recorded: dict[int, Any] | None = None  # recorded_trials, until a trial is logged
 
     def _open_experiment(self, name: str) -> tuple[Any, str]:
-        """A client of the store and the experiment's id, made (with the study's tags and view)
-        if it is not there; the tags an older store lacks are added. Done once per process,
-        store and experiment (a launcher's worker runs many jobs; MLflow keeps the store open
-        for the process), and again only for tags this process has not made sure of (a
-        plug-in's metric, registered since)."""
-        wanted = experiment_tags()
-        known = _SET_UP.get((self.uri, name))
-        if known is not None and known.tags == wanted:
-            return known.client, known.experiment_id
-        # The first use of a SQLite store creates its schema; two processes doing that at once
-        # collide (MLflow's migrations are not concurrent-safe), so they take turns.
-        with store_init_lock(self.uri):
-            client = known.client if known is not None else open_client(self.uri)
-            experiment_id = _set_up_experiment(client, self.uri, name, wanted)
-        _SET_UP[(self.uri, name)] = _SetUp(client, experiment_id, wanted)
-        return client, experiment_id
+        return open_experiment(self.uri, name)
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held while this job runs the scenario (see :func:`scenario_lock`)."""
@@ -454,6 +439,26 @@ class _SetUp:
 
 
 _SET_UP: dict[tuple[str, str], _SetUp] = {}  # (store URI, experiment) -> what was set up
+
+
+def open_experiment(uri: str, name: str) -> tuple[Any, str]:
+    """A client of the store and the experiment's id, made (with the study's tags and view)
+    if it is not there; the tags an older store lacks are added. Done once per process,
+    store and experiment (a launcher's worker runs many jobs; MLflow keeps the store open
+    for the process), and again only for tags this process has not made sure of (a
+    plug-in's metric, registered since). The recorder process does it ahead of the job's
+    first call (``vlmplan.recorder``)."""
+    wanted = experiment_tags()
+    known = _SET_UP.get((uri, name))
+    if known is not None and known.tags == wanted:
+        return known.client, known.experiment_id
+    # The first use of a SQLite store creates its schema; two processes doing that at once
+    # collide (MLflow's migrations are not concurrent-safe), so they take turns.
+    with store_init_lock(uri):
+        client = known.client if known is not None else open_client(uri)
+        experiment_id = _set_up_experiment(client, uri, name, wanted)
+    _SET_UP[(uri, name)] = _SetUp(client, experiment_id, wanted)
+    return client, experiment_id
 
 
 def _set_up_experiment(client: Any, uri: str, name: str, wanted: dict[str, str]) -> str:

@@ -48,19 +48,52 @@ def _runs(uri: str, experiment: str) -> dict[str, dict]:
     return runs
 
 
-def test_records_through_the_recorder_are_the_jobs_own(make_cfg, tmp_path):
+@pytest.fixture
+def unasked(monkeypatch):
+    """What each job's ``RemoteTracker.begin_unasked`` answered, in order."""
+    answers: list[bool] = []
+    original = recorder.RemoteTracker.begin_unasked
+
+    def spy(self, rerun):
+        answers.append(original(self, rerun))
+        return answers[-1]
+
+    monkeypatch.setattr(recorder.RemoteTracker, "begin_unasked", spy)
+    return answers
+
+
+@pytest.fixture
+def command_process(monkeypatch):
+    """This process as a command's (``recorder.start``), put back after the test with no
+    recorder left for the tests that follow."""
+    monkeypatch.setattr(recorder, "_command", False)
+    yield
+    recorder.let_go()
+
+
+def test_records_through_the_recorder_are_the_jobs_own(make_cfg, tmp_path, unasked):
+    """The first job finds no store and starts its trials before the recorder is ready
+    (``begin_unasked``); the second finds its trials recorded and runs none."""
     from vlmplan.run import run_scenario
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    for mode in ("inline", "process"):
+    for mode, experiment in (("process", "process"), ("inline", "inline"), ("process", "process")):
         cfg = make_cfg(
             "model=oracle", "planner=cl_short", "trials=2", f"tracking.recorder={mode}",
-            f"tracking.experiment={mode}", f"cache.dir={tmp_path / mode}-cache",
+            f"tracking.experiment={experiment}", f"cache.dir={tmp_path / mode}-cache",
         )  # fmt: skip
-        result = run_scenario(cfg, tmp_path / mode)
-        assert len(result.records) == 2 and result.scenario_run_id
+        result = run_scenario(cfg, tmp_path / f"{mode}-{len(unasked)}")
+        assert result.scenario_run_id
+        assert len(result.records) == (0 if len(unasked) == 2 else 2)
+    assert unasked == [True, False]  # the second process job: the key is recorded, it asks
+    assert not recorder.started()  # library calls: not the command's process
     inline, remote = _runs(uri, "inline"), _runs(uri, "process")
     assert sorted(inline) == sorted(remote) and len(remote) == 3  # the scenario, two trials
+    scenario = "cube_easy/oracle/CL-S"
+    attempts = [
+        r["tags"].pop("vlmplan.attempt", None) for r in (remote[scenario], inline[scenario])
+    ]
+    assert attempts == ["2", "1"]  # the second process job resumed the scenario run
     for name, run in remote.items():
         assert run["pid"] == str(os.getpid())  # the job's process, not the recorder's
         for part in ("status", "tags", "params", "artifacts"):
@@ -174,8 +207,103 @@ def test_an_answer_to_an_interrupted_call_is_skipped():
     child = recorder.Recorder()
     try:
         child.sequence += 1  # as if call number 1 was sent and its answer never read
-        recorder._send(child.process.stdin, (child.sequence, "tracker", (1, "flush", ())))
+        recorder._send(child.process.stdin, (child.sequence, "tracker", (1, "flush", ()), False))
         with pytest.raises(KeyError, match="^2$"):  # call 2's own answer: no tracker 2 in the child
             child.call("tracker", 2, "flush", ())
     finally:
         child.close()
+
+
+def test_the_store_is_unrecorded_only_where_certain(tmp_path):
+    """``store.scenario_unrecorded``: a file not there yet, or MLflow's tables without the
+    key; anything else (another key's runs aside) makes the job ask the store."""
+    import sqlite3
+
+    from mlflow.tracking import MlflowClient
+
+    from vlmplan.store import SCENARIO, scenario_unrecorded
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    assert scenario_unrecorded(uri, "k1")
+    client = MlflowClient(uri)
+    run = client.create_run(client.create_experiment("e"), tags={SCENARIO: "k1"})
+    assert not scenario_unrecorded(uri, "k1")
+    assert scenario_unrecorded(uri, "k2")
+    client.delete_run(run.info.run_id)  # a deleted run still holds its key: not certain
+    assert not scenario_unrecorded(uri, "k1")
+    (tmp_path / "folder.db").mkdir()
+    assert not scenario_unrecorded(f"sqlite:///{tmp_path / 'folder.db'}", "k1")
+    with sqlite3.connect(tmp_path / "other.db") as db:
+        db.execute("create table notes (x)")
+    assert not scenario_unrecorded(f"sqlite:///{tmp_path / 'other.db'}", "k1")
+    (tmp_path / "dangling.db").symlink_to(tmp_path / "nowhere" / "x.db")
+    assert not scenario_unrecorded(f"sqlite:///{tmp_path / 'dangling.db'}", "k1")
+    assert not scenario_unrecorded("http://127.0.0.1:9", "k1")
+    assert not scenario_unrecorded(str(tmp_path / "mlruns"), "k1")  # a folder store
+
+
+def test_a_model_whose_queries_are_paid_for_waits_for_the_store(make_cfg, tmp_path, unasked,
+                                                                monkeypatch):  # fmt: skip
+    from vlmplan.models.oracle import OracleModel
+    from vlmplan.run import run_scenario
+
+    monkeypatch.setattr(OracleModel, "queries_free", False)
+    cfg = make_cfg("model=oracle", "planner=ol", "trials=1", "tracking.recorder=process")
+    assert len(run_scenario(cfg, tmp_path / "out").records) == 1
+    assert unasked == []  # never asked: the store was
+
+
+def test_the_command_starts_the_recorder_before_composing_unless_nothing_is_recorded(
+    monkeypatch,
+):
+    started = []
+    monkeypatch.setattr(recorder, "recorder", lambda: started.append(1))
+    for argv, wanted in [
+        (["env=cube_easy", "model=oracle"], True),
+        (["budget.usd=null", "tracking.enabled=true"], True),
+        (["-m", "planner=ol,cl_short"], False),  # a sweep's jobs start their own
+        (["--cfg", "job"], False),
+        (["tracking.enabled=false"], False),
+        (["tracking.enabled=False"], False),
+        (["tracking.recorder=inline"], False),
+        (["budget.usd=2"], False),
+        (["+estimate.out=est.json"], False),
+        (["estimate.enabled=true"], False),
+    ]:
+        started.clear()
+        recorder.early(argv)
+        assert bool(started) == wanted, argv
+
+
+def test_a_recorder_started_early_is_let_go_where_the_config_records_nothing(
+    make_cfg, command_process
+):
+    recorder.early(["model=oracle"])
+    child = recorder._recorder
+    assert child is not None and not recorder.started()
+    recorder.start(make_cfg("tracking.enabled=false"))
+    assert recorder._recorder is None and recorder.started()
+    assert child.process.wait(timeout=30) == 0  # its input closed: it ended
+
+
+def test_a_store_the_recorder_could_not_prepare_fails_the_job_as_inline(
+    make_cfg, tmp_path, command_process
+):
+    """``prepare`` has the recorder check and open the store ahead of the job: a store that
+    cannot be opened (a folder) stops the job with the message the job's own Tracker gives."""
+    from vlmplan.run import run_scenario
+
+    (tmp_path / "folder.db").mkdir()
+    messages = {}
+    for mode in ("inline", "auto"):
+        cfg = make_cfg(
+            "model=oracle", "planner=ol", "trials=1", f"tracking.recorder={mode}",
+            f"tracking.uri=sqlite:///{tmp_path / 'folder.db'}",
+        )  # fmt: skip
+        recorder.start(cfg)
+        recorder.prepare(cfg)  # the command's, once the config and model are checked
+        assert (recorder._recorder is not None) == (mode == "auto")
+        with pytest.raises(TrackingError) as caught:
+            run_scenario(cfg, tmp_path / mode)
+        messages[mode] = str(caught.value)
+    assert messages["auto"] == messages["inline"]

@@ -137,6 +137,9 @@ class ModelBase:
     on as ``**common``."""
 
     takes_images: bool = False
+    # no query costs money or a service's quota (a scripted or local model): a job's trials
+    # may start before its store has answered (vlmplan.recorder.RemoteTracker.begin_unasked)
+    queries_free: bool = False
 
     def __init__(self, *, id: str, trial_timeout: float, timeout: float, num_retries: int) -> None:
         self.id = id

@@ -46,6 +46,7 @@ def _load(path: str) -> tuple[Any, Any]:  # the tokenizer and the model
 
 class SmolLM2Model(ModelBase):
     takes_images = False
+    queries_free = True  # on this machine
 
     def __init__(
         self, *, model_path: str | None, max_tokens: int, images: bool, **common: Any

@@ -25,6 +25,7 @@ class OracleModel(ModelBase):
     satisfies every rule and placements the motion planner accepts, and answers with the plan."""
 
     takes_images = False
+    queries_free = True  # scripted
 
     def __init__(self, **common: Any) -> None:
         """The fields of :class:`~vlmplan.models.configs.OracleConfig`: only the common ones."""

@@ -32,6 +32,8 @@ PLANNER_PARAMS = ("planner", "horizon", "warm_start", "budget")
 
 
 class ReplayModel(ModelBase):
+    queries_free = True  # replies read from a store
+
     def __init__(
         self,
         *,
