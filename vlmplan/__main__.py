@@ -10,8 +10,13 @@ import logging
 import sys
 from pathlib import Path
 
-import hydra
-from omegaconf import DictConfig
+if __name__ == "__main__":  # `python -m vlmplan`: its recorder imports mlflow while this
+    from vlmplan.recorder import early  # process imports Hydra and composes the config
+
+    early(sys.argv[1:])
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 from vlmplan.config import ConfigError, key_in_overrides, register_configs, validate
 
@@ -123,7 +128,7 @@ def cli() -> None:
 
     refuse_key_overrides(sys.argv[1:])
     sys.argv[1:] = estimate_overrides(take_credentials(sys.argv[1:]))
-    recorder.early(sys.argv[1:])  # mlflow imports there while Hydra composes
+    recorder.early(sys.argv[1:])  # the `vlmplan` script's (python -m vlmplan's started it)
     try:  # before Hydra composes: what a plug-in registers is usable in this command
         plugins.load(plugins.from_argv(sys.argv[1:]))
     except plugins.PluginError as err:

@@ -44,14 +44,12 @@ import sys
 import threading
 from collections.abc import Iterable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
-from omegaconf import DictConfig, OmegaConf
+if TYPE_CHECKING:  # the rest is imported where used: `python -m vlmplan` starts the recorder
+    from omegaconf import DictConfig  # before it imports Hydra, and the recorder imports mlflow
 
-from vlmplan.locks import scenario_lock
-from vlmplan.scenario import Scenario
-from vlmplan.store import RemoteError, TrackingError
-from vlmplan.uris import register_uri_secrets, resolve_uri
+    from vlmplan.scenario import Scenario
 
 log = logging.getLogger(__name__)
 MODES = ("auto", "process", "inline")
@@ -95,6 +93,8 @@ class Recorder:
 
     def call(self, method: str, *args: Any) -> Any:
         """Run ``method`` in the child and return its answer (or raise its error)."""
+        from vlmplan.store import TrackingError
+
         with self.lock:
             if self.broken is not None:
                 raise TrackingError(f"the MLflow recorder process cannot be used: {self.broken}")
@@ -155,8 +155,8 @@ _ids = itertools.count(1)  # the jobs' trackers in the child, by this process's 
 _command = False  # this process runs a job of `python -m vlmplan`: auto means the recorder
 SINGLE_JOB_REFUSES = ("-m", "--multirun", "--cfg", "-c", "--help", "-h", "--hydra-help",
                       "--info", "-i", "--shell-completion", "-sc")  # fmt: skip
-ARGV_OFF = ("tracking.enabled=false", "tracking.recorder=inline", "estimate.enabled=true",
-            "estimate.out=", "budget.usd=")  # fmt: skip
+ARGV_OFF = ("tracking.enabled=false", "tracking.recorder=inline", "estimate=true",
+            "estimate.enabled=true", "estimate.out=", "budget.usd=")  # fmt: skip
 
 
 def wanted(cfg: DictConfig, started_here: bool) -> bool:
@@ -199,6 +199,8 @@ def prepare(cfg: DictConfig) -> None:
     its model's can stop it before its trials, so a refused command leaves no store made."""
     if _recorder is None or not wanted(cfg, started_here=_command):
         return
+    from vlmplan.uris import resolve_uri
+
     uri = resolve_uri(cfg.tracking.uri)
     plugins = list(cfg.get("plugins") or ())
     _recorder.post("prepare", _setting(), uri, str(cfg.tracking.experiment),
@@ -243,6 +245,10 @@ class RemoteTracker:
     """A job's :class:`vlmplan.tracking.Tracker`, in the recorder process."""
 
     def __init__(self, cfg: DictConfig, scenario: Scenario, described: dict[str, Any]) -> None:
+        from omegaconf import OmegaConf
+
+        from vlmplan.uris import register_uri_secrets, resolve_uri
+
         self.uri = resolve_uri(cfg.tracking.uri)
         register_uri_secrets(self.uri)
         self.experiment = str(cfg.tracking.experiment)
@@ -287,6 +293,8 @@ class RemoteTracker:
 
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """Held by the job while it runs the scenario (:func:`vlmplan.store.scenario_lock`)."""
+        from vlmplan.locks import scenario_lock
+
         return scenario_lock(self.uri, self.experiment, self.scenario.key, self.scenario.label)
 
     def mark_orphans_killed(self) -> int:
@@ -369,7 +377,7 @@ def _plain(value: Any) -> bool:
 def _portable(err: BaseException) -> BaseException:
     """``err`` as the job can raise it: itself where it pickles and its class imports without
     mlflow (vlmplan's own errors, Python's), else a :class:`RemoteError` that names it."""
-    from vlmplan.store import from_store
+    from vlmplan.store import RemoteError, from_store
 
     module = type(err).__module__
     if module == "builtins" or module.startswith("vlmplan."):
@@ -397,6 +405,7 @@ def _prepare(setting: dict[str, Any], uri: str, experiment: str, wait_s: float,
     ready: its :class:`Tracker` then finds them done (``tracking.open_experiment``)."""
     from vlmplan.store import check_store
     from vlmplan.tracking import open_experiment
+    from vlmplan.uris import register_uri_secrets
 
     _take(setting, plugin_names)
     register_uri_secrets(uri)
@@ -407,6 +416,8 @@ def _prepare(setting: dict[str, Any], uri: str, experiment: str, wait_s: float,
 def _open(config: dict[str, Any], scenario: Scenario, described: dict[str, Any],
           setting: dict[str, Any]) -> Any:  # fmt: skip
     """The child's Tracker for one job, with the job's folder, environment and plug-ins."""
+    from omegaconf import OmegaConf
+
     from vlmplan.tracking import Tracker
 
     cfg = OmegaConf.create(config)

@@ -269,6 +269,7 @@ def test_the_command_starts_the_recorder_before_composing_unless_nothing_is_reco
         (["budget.usd=2"], False),
         (["+estimate.out=est.json"], False),
         (["estimate.enabled=true"], False),
+        (["estimate=true"], False),  # as typed: the command's early start reads argv unchanged
     ]:
         started.clear()
         recorder.early(argv)
@@ -307,3 +308,30 @@ def test_a_store_the_recorder_could_not_prepare_fails_the_job_as_inline(
             run_scenario(cfg, tmp_path / mode)
         messages[mode] = str(caught.value)
     assert messages["auto"] == messages["inline"]
+
+
+def test_python_m_vlmplan_starts_its_recorder_before_importing_hydra(tmp_path):
+    """The recorder's mlflow import (2 to 3 s) overlaps all of the job's own start-up."""
+    script = tmp_path / "job.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import runpy, sys
+            import vlmplan.recorder as recorder
+            spawn = recorder.recorder
+            def noted():
+                print("HYDRA_AT_SPAWN", "hydra" in sys.modules, flush=True)
+                return spawn()
+            recorder.recorder = noted
+            sys.argv = ["vlmplan", "env=cube_easy", "trials=0"]  # refused after the spawn
+            runpy.run_module("vlmplan", run_name="__main__")
+            """
+        )
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 2, done.stderr[-2000:]  # trials=0: a bad configuration
+    assert "HYDRA_AT_SPAWN False" in done.stdout.splitlines()[0]
+    assert not (tmp_path / "mlflow.db").exists()  # refused: no store made
