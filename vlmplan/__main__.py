@@ -37,7 +37,7 @@ def main(cfg: DictConfig) -> None:
     from vlmplan.plugins import PluginError
     from vlmplan.plugins import load as load_plugins
     from vlmplan.render import RendererError, probe_renderer
-    from vlmplan.run import ResumeError, format_metrics, prepare_model, run_scenario
+    from vlmplan.run import ResumeError, format_metrics, prepare_model, run_scenario, warm_up_behind
     from vlmplan.scenario import scenario_of
     from vlmplan.store import TrackingError
     from vlmplan.tasks import get_task
@@ -53,6 +53,8 @@ def main(cfg: DictConfig) -> None:
             return
         recorder.start(cfg)  # mlflow imports there while this job gets ready
         model = prepare_model(cfg)
+        if not cfg.tracking.enabled or recorder.wanted(cfg, started_here=True):
+            warm_up_behind(model)  # litellm imports while the renderer and scene are made
         renders = model.takes_images or cfg.record.video
         if renders or (cfg.record.images and cfg.record.scene_views):
             probe_renderer(get_task(cfg.env.id), cfg.render.width, cfg.render.height)

@@ -159,8 +159,8 @@ def _run_scenario(
     cfg: DictConfig, out_dir: Path, model: PlannerModel | None, on_trial: OnTrial | None
 ) -> ScenarioResult:
     job = Job.of(cfg, out_dir, model or prepare_model(cfg), on_trial)
-    warm_up(job.model)
     if not cfg.tracking.enabled:
+        warm_up(job.model)
         return _run_trials(job, None)
     from vlmplan import recorder
     from vlmplan.store import TrackingError, error_name, from_store, resolve_uri
@@ -171,9 +171,11 @@ def _run_scenario(
         tracker: Tracker | recorder.RemoteTracker
         if recorder.wanted(cfg, recorder.started()):  # its own process (vlmplan/recorder.py)
             tracker = recorder.RemoteTracker(cfg, job.scenario, described)
+            warm_up(job.model)  # while the recorder opens the store
         else:
             from vlmplan.tracking import Tracker
 
+            warm_up(job.model)
             tracker = Tracker(cfg, job.scenario, described)
         with tracker.lock():
             return _run_trials(job, tracker)
@@ -189,9 +191,46 @@ def _run_scenario(
         raise
 
 
+class _WarmUp(threading.Thread):
+    """A model's ``warm_up`` on a thread of its own (:func:`warm_up_behind`); its error, if
+    it raised one, is raised again by :func:`warm_up`."""
+
+    def __init__(self, warm: Callable[[], None]) -> None:
+        super().__init__(name="warm-up", daemon=True)
+        self.warm = warm
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.warm()
+        except BaseException as err:  # the job's thread raises it (warm_up)
+            self.error = err
+
+
+_warming: dict[int, _WarmUp] = {}  # by id(model): warm-ups under way on a thread
+
+
+def warm_up_behind(model: PlannerModel) -> None:
+    """Start the model's ``warm_up`` on a thread of its own, for the job's set-up to go on
+    meanwhile (the command's, where mlflow is not imported in this process: two imports at
+    once on two threads hand the interpreter lock back and forth, and each takes longer);
+    :func:`warm_up` waits for it."""
+    warm = getattr(model, "warm_up", None)
+    if callable(warm) and id(model) not in _warming:
+        _warming[id(model)] = thread = _WarmUp(warm)
+        thread.start()
+
+
 def warm_up(model: PlannerModel) -> None:
-    """The model's ``warm_up`` (litellm's import, for one), where it has one: a model of the
-    :class:`~vlmplan.models.base.PlannerModel` protocol alone need not."""
+    """The model's ``warm_up`` (litellm's import, for one), where it has one (a model of the
+    :class:`~vlmplan.models.base.PlannerModel` protocol alone need not), or the end of the
+    one :func:`warm_up_behind` started."""
+    thread = _warming.pop(id(model), None)
+    if thread is not None:
+        thread.join()
+        if thread.error is not None:
+            raise thread.error
+        return
     warm = getattr(model, "warm_up", None)
     if callable(warm):
         warm()

@@ -91,6 +91,12 @@ class CachedModel:
     def check_ready(self) -> None:
         self.model.check_ready()
 
+    def warm_up(self) -> None:
+        """The model's own (:func:`vlmplan.run.warm_up`): litellm's import, for one."""
+        warm = getattr(self.model, "warm_up", None)
+        if callable(warm):
+            warm()
+
     def describe(self) -> dict[str, str]:
         return self.model.describe()
 

@@ -124,12 +124,14 @@ class LiteLLMModel(ModelBase):
             )
 
     def warm_up(self) -> None:
-        """Import litellm now, on the job's thread. Not on a thread of its own beside the
-        job's set-up: two threads importing at once hand the interpreter lock back and forth
-        at every file read, and the first request came 2 s later that way (13.6 s against
-        11.4 s, alternating, ``bench/startup.py``). A failed import is not reported here: the
-        first request imports again and fails as it would have, with the error in the trial's
-        record."""
+        """Import litellm now (a second call waits for the first's import, then returns). The
+        command calls it on a thread of its own while the job makes its renderer and scene
+        (``vlmplan.run.warm_up_behind``), where mlflow is imported in another process; else
+        on the job's thread before its store is opened: two imports at once on two threads
+        hand the interpreter lock back and forth at every file read (the first request came
+        2 s later that way, 13.6 s against 11.4 s, ``bench/startup.py``). A failed import is
+        not reported here: the first request imports again and fails as it would have, with
+        the error in the trial's record."""
         _import_quietly()
 
     def describe(self) -> dict[str, str]:
