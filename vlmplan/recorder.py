@@ -75,21 +75,61 @@ def _receive(stream: IO[bytes]) -> Any:
 
 
 class Recorder:
-    """The child process and the calls to it, one at a time (the trial threads share it)."""
+    """The child process and the calls to it, one at a time (the trial threads share it).
+
+    A thread of its own reads the child's answers as they come and hands each to the call
+    waiting for it: the child never waits on a full pipe (the answers to posted calls, and the
+    log lines they carry, are read at once), and a call interrupted while it waits (Ctrl-C)
+    leaves the stream sound, its answer read and dropped when it comes."""
 
     def __init__(self) -> None:
         package_root = str(Path(__file__).resolve().parents[1])
         path = os.environ.get("PYTHONPATH")
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (package_root, path) if p))
+        # not `-m`, which puts the current folder first on sys.path: started from another
+        # checkout's folder, the child would run that checkout's vlmplan
+        start = f"import sys; sys.path[0] = {package_root!r}; import vlmplan.recorder; "
+        start += "vlmplan.recorder.main()"
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "vlmplan.recorder"],
+            [sys.executable, "-c", start],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             env=env,
         )
+        self.owner = os.getpid()  # a process forked from this one has none of its own
         self.lock = threading.Lock()
         self.sequence = 0
         self.broken: str | None = None  # why no further call can be made
+        self._answers = threading.Condition()
+        self._waiting: dict[int, tuple[bool, Any] | None] = {}  # by sequence: its answer, once in
+        self._ended: str | None = None  # how the child's answers ended
+        threading.Thread(target=self._read, name="recorder-answers", daemon=True).start()
+
+    def _read(self) -> None:
+        """The child's answers, each handed to its call (or dropped: a posted call's, or an
+        interrupted one's), its log lines to the job's loggers, until its output ends."""
+        assert self.process.stdout is not None
+        while True:
+            try:
+                answer = _receive(self.process.stdout)
+            except Exception as err:  # a stream that cannot be read further
+                log.debug("recorder: its answers cannot be read: %s", err)
+                answer = None
+            if answer is None:
+                break
+            sequence, ok, value, records = answer
+            _emit(records)
+            with self._answers:
+                if sequence in self._waiting:
+                    self._waiting[sequence] = (ok, value)
+                    self._answers.notify_all()
+        try:
+            code: int | None = self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            code = None
+        with self._answers:
+            self._ended = f"exit {code}"
+            self._answers.notify_all()
 
     def call(self, method: str, *args: Any) -> Any:
         """Run ``method`` in the child and return its answer (or raise its error)."""
@@ -100,34 +140,40 @@ class Recorder:
                 raise TrackingError(f"the MLflow recorder process cannot be used: {self.broken}")
             self.sequence += 1
             mine = self.sequence
+            with self._answers:
+                self._waiting[mine] = None
             try:
-                assert self.process.stdin is not None and self.process.stdout is not None
-                _send(self.process.stdin, (mine, method, args, False))
-                while True:
-                    answer = _receive(self.process.stdout)
-                    if answer is None:
-                        code = self.process.poll()
-                        self.broken = f"it ended (exit {code})"
-                        raise TrackingError(
-                            f"the MLflow recorder process ended (exit {code}) during {method}"
-                        )
-                    sequence, ok, value, records = answer
-                    _emit(records)
-                    if sequence == mine:  # an answer to a call interrupted before it came
-                        break  # is skipped
-            except (BrokenPipeError, OSError) as err:
-                self.broken = f"{type(err).__name__}: {err}"
-                raise TrackingError(f"the MLflow recorder process cannot be used: {err}") from err
-            except BaseException:  # Ctrl-C while the message was sent: the stream is not sound
-                self.broken = f"a call ({method}) was interrupted"
-                raise
+                try:
+                    assert self.process.stdin is not None
+                    _send(self.process.stdin, (mine, method, args, False))
+                except (BrokenPipeError, OSError) as err:
+                    self.broken = f"{type(err).__name__}: {err}"
+                    raise TrackingError(
+                        f"the MLflow recorder process cannot be used: {err}"
+                    ) from err
+                except BaseException:  # Ctrl-C while writing: part of a message may have gone
+                    self.broken = f"a call ({method}) was interrupted"
+                    raise
+                with self._answers:  # Ctrl-C while waiting: the answer is dropped when it comes
+                    while self._waiting[mine] is None and self._ended is None:
+                        self._answers.wait()
+                    answer = self._waiting[mine]
+                if answer is None:
+                    self.broken = f"it ended ({self._ended})"
+                    raise TrackingError(
+                        f"the MLflow recorder process ended ({self._ended}) during {method}"
+                    )
+            finally:
+                with self._answers:
+                    del self._waiting[mine]
+        ok, value = answer
         if not ok:
             raise value
         return value
 
     def post(self, method: str, *args: Any) -> None:
-        """Send a call without waiting for its answer (the next :meth:`call` reads past it;
-        an error it raised is raised again by the call that needs what it did)."""
+        """Send a call without waiting for its answer (it is read and dropped; an error it
+        raised is raised again by the call that needs what it did)."""
         with self.lock:
             if self.broken is not None:
                 return
@@ -139,7 +185,13 @@ class Recorder:
                 self.broken = f"{type(err).__name__}: {err}"
 
     def close(self) -> None:
-        """End the child: its input closed, it exits."""
+        """End the child: its input closed, it exits; at once if it was never sent anything
+        (it may still be importing mlflow, and has nothing to write). Nothing in a process
+        forked from its owner's (the pipes are the owner's)."""
+        if os.getpid() != self.owner:
+            return
+        if self.sequence == 0:
+            self.process.kill()
         with contextlib.suppress(OSError, ValueError):
             if self.process.stdin is not None:
                 self.process.stdin.close()
@@ -153,8 +205,8 @@ _recorder: Recorder | None = None
 _recorder_lock = threading.Lock()
 _ids = itertools.count(1)  # the jobs' trackers in the child, by this process's numbers
 _command = False  # this process runs a job of `python -m vlmplan`: auto means the recorder
-SINGLE_JOB_REFUSES = ("-m", "--multirun", "--cfg", "-c", "--help", "-h", "--hydra-help",
-                      "--info", "-i", "--shell-completion", "-sc")  # fmt: skip
+SINGLE_JOB_REFUSES = ("-m", "--multirun", "hydra.mode=multirun", "--cfg", "-c", "--help", "-h",
+                      "--hydra-help", "--info", "-i", "--shell-completion", "-sc")  # fmt: skip
 ARGV_OFF = ("tracking.enabled=false", "tracking.recorder=inline", "estimate=true",
             "estimate.enabled=true", "estimate.out=", "budget.usd=")  # fmt: skip
 
@@ -227,6 +279,8 @@ def recorder() -> Recorder:
     """This process's recorder, started on first use."""
     global _recorder
     with _recorder_lock:
+        if _recorder is not None and _recorder.owner != os.getpid():
+            _recorder = None  # forked: the parent's, whose pipes it must not use
         if _recorder is None or _recorder.broken is not None:
             if _recorder is not None:
                 _recorder.close()
@@ -458,6 +512,7 @@ def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
         value: Any = None
         try:
             if method == "prepare":
+                unprepared = None  # this job's, not an earlier job's that never opened
                 try:
                     _prepare(*args)
                 except BaseException as err:
@@ -490,7 +545,7 @@ def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
                     if posted:  # the job's next call that waits raises it
                         failed[key] = _portable(err)
                     raise
-                if name in ("finish_scenario", "fail_scenario"):
+                if name in ("finish_scenario", "fail_scenario", "close"):
                     closed.add(key)
             ok = True
         except BaseException as err:

@@ -262,6 +262,7 @@ def test_the_command_starts_the_recorder_before_composing_unless_nothing_is_reco
         (["env=cube_easy", "model=oracle"], True),
         (["budget.usd=null", "tracking.enabled=true"], True),
         (["-m", "planner=ol,cl_short"], False),  # a sweep's jobs start their own
+        (["hydra.mode=MULTIRUN", "planner=ol,cl_short"], False),
         (["--cfg", "job"], False),
         (["tracking.enabled=false"], False),
         (["tracking.enabled=False"], False),
@@ -284,7 +285,7 @@ def test_a_recorder_started_early_is_let_go_where_the_config_records_nothing(
     assert child is not None and not recorder.started()
     recorder.start(make_cfg("tracking.enabled=false"))
     assert recorder._recorder is None and recorder.started()
-    assert child.process.wait(timeout=30) == 0  # its input closed: it ended
+    assert child.process.poll() is not None  # it ended
 
 
 def test_a_store_the_recorder_could_not_prepare_fails_the_job_as_inline(
@@ -335,3 +336,124 @@ def test_python_m_vlmplan_starts_its_recorder_before_importing_hydra(tmp_path):
     assert done.returncode == 2, done.stderr[-2000:]  # trials=0: a bad configuration
     assert "HYDRA_AT_SPAWN False" in done.stdout.splitlines()[0]
     assert not (tmp_path / "mlflow.db").exists()  # refused: no store made
+
+
+def test_a_call_interrupted_while_it_waits_leaves_the_recorder_usable(tmp_path):
+    """Ctrl-C while a call waits for its answer (the first waits out the child's mlflow
+    import): the job's later calls (marking the scenario run FAILED) still reach the child,
+    the interrupted call's answer dropped when it comes."""
+    script = tmp_path / "interrupt.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import os, signal, threading
+            from vlmplan import recorder
+            child = recorder.Recorder()
+            threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+            try:
+                child.call("tracker", 1, "flush", ())
+                print("NOT INTERRUPTED")
+            except KeyboardInterrupt:
+                print("INTERRUPTED")
+            try:
+                child.call("tracker", 2, "flush", ())
+            except KeyError as err:
+                print("ANSWERED", err)
+            except Exception as err:
+                print("BROKEN", type(err).__name__, err)
+            child.close()
+            """
+        )
+    )
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )  # fmt: skip
+    assert done.stdout.splitlines()[:2] == ["INTERRUPTED", "ANSWERED 2"], done.stdout + done.stderr
+
+
+def test_answers_to_posted_calls_never_fill_the_pipe():
+    """Posted calls are not waited for, but the child answers each (with its log lines): those
+    answers are read as they come, or a child with a full pipe would stop reading, and the
+    job would wait on it for ever."""
+    import threading
+
+    child = recorder.Recorder()
+    try:
+        big = "x" * 20_000  # each answer is a KeyError naming it: 20 KB
+        posting = threading.Thread(
+            target=lambda: [child.post("tracker", big + str(i), "flush", ()) for i in range(40)],
+            daemon=True,
+        )
+        posting.start()
+        posting.join(timeout=240)
+        assert not posting.is_alive(), "the recorder stopped reading: its answers filled the pipe"
+        with pytest.raises(KeyError):
+            child.call("tracker", 0, "flush", ())
+    finally:
+        child.process.kill()
+        child.close()
+
+
+def test_a_recorder_never_sent_anything_ends_at_once():
+    """Let go before any call (a config that records nothing, a refused one): the child is
+    ended, not waited for while it still imports mlflow."""
+    import signal
+
+    child = recorder.Recorder()
+    child.close()
+    assert child.process.returncode == -signal.SIGKILL
+
+
+def test_the_child_runs_this_vlmplan_whatever_folder_the_command_is_started_in(
+    tmp_path, monkeypatch
+):
+    """``python -m`` would put the current folder first: started in another checkout, the
+    child would run that checkout's recorder (and Tracker)."""
+    other = tmp_path / "vlmplan"
+    other.mkdir()
+    (other / "__init__.py").write_text("")
+    (other / "recorder.py").write_text("import sys\nsys.exit(3)\n")
+    monkeypatch.chdir(tmp_path)
+    child = recorder.Recorder()
+    try:
+        with pytest.raises(KeyError):  # this vlmplan's child: no tracker 1
+            child.call("tracker", 1, "flush", ())
+    finally:
+        child.close()
+
+
+def test_a_forked_process_starts_a_recorder_of_its_own(monkeypatch, command_process):
+    """A launcher's worker forked from a process with a recorder (joblib's multiprocessing
+    backend) must not share its pipes: it starts its own, and leaves the parent's alone."""
+    parent = recorder.recorder()
+    pid = os.getpid()
+    with monkeypatch.context() as forked_here:
+        forked_here.setattr(os, "getpid", lambda: pid + 1)
+        forked = recorder.recorder()
+        parent.close()  # as the forked process's exit would: not the parent's to end
+        parent_alive = parent.process.poll() is None
+    assert forked is not parent and parent_alive
+    forked.owner = pid  # this process's after all: ended here
+    forked.close()
+    parent.close()
+    assert parent.process.poll() is not None and forked.process.poll() is not None
+
+
+def test_a_store_an_earlier_job_could_not_prepare_is_not_the_next_jobs(
+    make_cfg, tmp_path, command_process
+):
+    """A reused worker: a job whose store could not be prepared and which never opened its
+    tracker (it stopped before) leaves nothing for the next job, whose own store is sound."""
+    from vlmplan.run import run_scenario
+
+    (tmp_path / "folder.db").mkdir()
+    bad = make_cfg("model=oracle", "planner=ol", "trials=1",
+                   f"tracking.uri=sqlite:///{tmp_path / 'folder.db'}")  # fmt: skip
+    recorder.start(bad)
+    recorder.prepare(bad)  # fails in the child; this job stops before its tracker
+    good = make_cfg("model=oracle", "planner=ol", "trials=1",
+                    f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}")  # fmt: skip
+    recorder.start(good)
+    recorder.prepare(good)
+    assert len(run_scenario(good, tmp_path / "out").records) == 1
