@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 if __name__ == "__main__":  # `python -m vlmplan`: its recorder imports mlflow while this
     from vlmplan.recorder import early  # process imports Hydra and composes the config
@@ -19,6 +20,9 @@ import hydra  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
 from vlmplan.config import ConfigError, key_in_overrides, register_configs, validate
+
+if TYPE_CHECKING:
+    from vlmplan.run import ScenarioResult
 
 log = logging.getLogger("vlmplan")
 
@@ -37,11 +41,9 @@ def main(cfg: DictConfig) -> None:
     from vlmplan.plugins import PluginError
     from vlmplan.plugins import load as load_plugins
     from vlmplan.render import RendererError, probe_renderer
-    from vlmplan.run import ResumeError, format_metrics, prepare_model, run_scenario, warm_up_behind
-    from vlmplan.scenario import scenario_of
+    from vlmplan.run import ResumeError, prepare_model, run_scenario, warm_up_behind
     from vlmplan.store import TrackingError
     from vlmplan.tasks import get_task
-    from vlmplan.uris import redact
 
     install_log_redaction()  # Hydra has set up its handlers by now
     try:
@@ -81,6 +83,15 @@ def main(cfg: DictConfig) -> None:
     except BudgetReached as err:  # budget.usd: the trials not started are not recorded
         log.error("stopped: %s", err)
         sys.exit(BUDGET_EXIT)
+    print_result(cfg, result)
+
+
+def print_result(cfg: DictConfig, result: ScenarioResult) -> None:
+    """What a job prints at its end: its metrics, where its records went, its MLflow run."""
+    from vlmplan.run import format_metrics
+    from vlmplan.scenario import scenario_of
+    from vlmplan.uris import redact
+
     name = scenario_of(cfg).label
     print(f"{name}: {format_metrics(result.metrics)}")
     if result.records:

@@ -492,6 +492,26 @@ def _import_mlflow() -> None:
         import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
 
 
+def _tracker_call(trackers: dict[int, Any], failed: dict[int, BaseException], closed: set[int],
+                  args: tuple[Any, ...], posted: bool) -> Any:  # fmt: skip
+    """A job's call of its child tracker: its answer, or the error it raised (kept for the
+    job's next call that waits, if nobody waits for this one)."""
+    key, name, call_args = args
+    if key in failed:
+        closed.add(key)
+        raise failed[key]
+    try:
+        attribute = getattr(trackers[key], name)
+        value = attribute(*call_args) if callable(attribute) else attribute
+    except BaseException as err:
+        if posted:  # the job's next call that waits raises it
+            failed[key] = _portable(err)
+        raise
+    if name in ("finish_scenario", "fail_scenario", "close"):
+        closed.add(key)
+    return value
+
+
 def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
     """Answer the job's calls until its end of the pipe closes."""
     trackers: dict[int, Any] = {}
@@ -534,19 +554,7 @@ def serve(inbox: IO[bytes], outbox: IO[bytes]) -> None:
                 finally:
                     unprepared = None
             else:
-                key, name, call_args = args
-                if key in failed:
-                    closed.add(key)
-                    raise failed[key]
-                try:
-                    attribute = getattr(trackers[key], name)
-                    value = attribute(*call_args) if callable(attribute) else attribute
-                except BaseException as err:
-                    if posted:  # the job's next call that waits raises it
-                        failed[key] = _portable(err)
-                    raise
-                if name in ("finish_scenario", "fail_scenario", "close"):
-                    closed.add(key)
+                value = _tracker_call(trackers, failed, closed, args, posted)
             ok = True
         except BaseException as err:
             value, ok = _portable(err), False
