@@ -130,14 +130,16 @@ def test_the_command_imports_litellm_on_a_thread_while_the_job_gets_ready(tmp_pa
         script.write_text(
             textwrap.dedent(
                 f"""
-                import runpy, sys, threading
+                import os, runpy, sys, threading
                 import vlmplan.models.llm as llm, vlmplan.render as render
                 real_import, real_probe = llm.import_litellm, render.probe_renderer
+                def note(line):  # one write a line: the two threads' lines never interleave
+                    os.write(1, (line + "\\n").encode())
                 def import_litellm():
-                    print("IMPORT", threading.current_thread().name, flush=True)
+                    note("IMPORT " + threading.current_thread().name)
                     return real_import()
                 def probe(*args):
-                    print("PROBE", flush=True)
+                    note("PROBE")
                     return real_probe(*args)
                 llm.import_litellm, render.probe_renderer = import_litellm, probe
                 sys.argv = ["vlmplan", "env=cube_easy", "planner=ol", "model=litellm",
